@@ -21,7 +21,7 @@ GRIDS = {
 
 @pytest.mark.parametrize("grid_name", GRIDS)
 @pytest.mark.parametrize(("x_sides", "y_sides"), SIDES)
-@pytest.mark.parametrize("method", ["auto", "dense"])
+@pytest.mark.parametrize("method", ["auto", "dense", "lines"])
 def test_equals_sparse_direct_solve(grid_name, x_sides, y_sides, method):
     grid = GRIDS[grid_name]
     solver = PoissonSolver(grid, x_sides, y_sides, method=method)
@@ -31,9 +31,11 @@ def test_equals_sparse_direct_solve(grid_name, x_sides, y_sides, method):
     assert np.max(np.abs(phi - exact)) <= 1e-10 * np.max(np.abs(exact))
 
 
-def test_singular_all_neumann_returns_zero_mean_solution():
+@pytest.mark.parametrize("method", ["auto", "dense"])
+def test_singular_all_neumann_returns_zero_mean_solution(method):
     grid = GRIDS["stretched"]
-    solver = PoissonSolver(grid, ("neumann", "neumann"), ("periodic", "periodic"))
+    solver = PoissonSolver(grid, ("neumann", "neumann"), ("periodic", "periodic"), method=method)
+    assert solver.method == ("lines along x" if method == "auto" else "dense")
     rhs = np.random.default_rng(1).standard_normal(grid.shape)
     area = grid.dx[:, None] * grid.dy[None, :]
     rhs -= np.sum(rhs * area) / area.sum()  # compatibility: zero integral
@@ -43,8 +45,9 @@ def test_singular_all_neumann_returns_zero_mean_solution():
     assert abs(np.sum(phi * area)) < 1e-10 * np.sum(np.abs(phi) * area)
 
 
-def test_batched_right_hand_sides():
-    grid = GRIDS["uniform"]
+@pytest.mark.parametrize("grid_name", GRIDS)
+def test_batched_right_hand_sides(grid_name):
+    grid = GRIDS[grid_name]
     solver = PoissonSolver(grid)
     rhs = np.random.default_rng(2).standard_normal((3, *grid.shape))
     batched = solver.solve(rhs)
@@ -63,3 +66,25 @@ def test_stretched_grid_is_uniform_in_its_core():
 def test_stretched_grid_rejects_a_core_less_than_a_cell_from_the_end():
     with pytest.raises(ValueError, match="core box"):
         Grid.stretched(0.1, (-1.0, 1.0), (-1.0, 1.0), (-0.95, 0.5), (-0.5, 0.5))
+
+
+def test_method_selection():
+    """Transforms where the spacing is uniform; line solves along the larger stretched direction."""
+    assert PoissonSolver(GRIDS["uniform"]).method == "transforms"
+    stretched = GRIDS["stretched"]
+    nx, ny = stretched.shape
+    assert PoissonSolver(stretched).method == "lines along " + ("x" if nx >= ny else "y")
+    assert PoissonSolver(stretched, ("periodic", "periodic"), ("neumann", "dirichlet")).method == "lines along y"
+    with pytest.raises(ValueError, match="method"):
+        PoissonSolver(stretched, method="cholesky")
+
+
+@pytest.mark.parametrize("grid_name", GRIDS)
+def test_local_right_hand_side(grid_name):
+    """A source near the body only (the coupling's corrections) takes the sparse forward path."""
+    grid = GRIDS[grid_name]
+    solver = PoissonSolver(grid, method="lines")
+    rhs = np.zeros(grid.shape)
+    rhs[5:9, 3:6] = np.random.default_rng(3).standard_normal((4, 3))
+    exact = spla.spsolve(solver.operator().tocsc(), rhs.ravel()).reshape(grid.shape)
+    assert np.max(np.abs(solver.solve(rhs) - exact)) <= 1e-10 * np.max(np.abs(exact))

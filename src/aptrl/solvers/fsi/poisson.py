@@ -23,6 +23,19 @@ is the exact solution (the fast diagonalisation method, Lynch, Rice & Thomas
   per direction - O(n^2) per line, but BLAS-fast at the sizes used here and
   insensitive to prime factors such as the paper's 97.
 
+Diagonalising one direction is enough: in the eigenbasis of ``A_s`` (the
+*spectral* direction) the 2-D problem splits into one tridiagonal system per
+mode ``k`` along the other (*line*) direction,
+
+    (A_l + lambda_s[k] I) phi_k = b_k,
+
+solved exactly by the Thomas algorithm (no pivoting: each system is diagonally
+dominant) with factors precomputed once. On a grid stretched in both directions
+this halves the dense matrix products of a solve (the default, ``"auto"``). The
+one singular system (the constant spectral mode when the line direction has no
+Dirichlet side) is solved by the line direction's own eigenvectors instead,
+which keeps the zero-mean convention below.
+
 No iteration, no tolerance: the result equals a sparse direct solve of the same
 operator to round-off (``tests/fsi/test_poisson.py``). A right-hand side may
 carry leading batch dimensions, which the coupling solve uses to build many
@@ -34,6 +47,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 import scipy.fft
 import scipy.sparse as sp
@@ -115,6 +129,21 @@ class _Diagonalisation1D:
             return fwd(a, type=kind, axis=axis, norm="ortho", workers=1)
         return _apply(self.forward_matrix, a, axis)
 
+    def forward_sparse(self, a: np.ndarray, axis: int) -> np.ndarray:
+        """:meth:`forward`, skipping the lines of ``a`` along ``axis`` that are all zero.
+
+        The coupling's correction solves have a right-hand side only near the body: a
+        dense forward product then costs the width of that band, not of the grid.
+        """
+        if self.transform is not None:
+            return self.forward(a, axis)
+        other = tuple(range(a.ndim - 1)) if axis == -1 else (*range(a.ndim - 2), a.ndim - 1)
+        support = np.flatnonzero(np.any(a != 0.0, axis=other))
+        if 2 * support.size > a.shape[axis]:
+            return self.forward(a, axis)
+        M = self.forward_matrix[:, support]
+        return M @ a[..., support, :] if axis == -2 else a[..., support] @ M.T
+
     def backward(self, a: np.ndarray, axis: int) -> np.ndarray:
         if self.transform is not None:
             _, bwd, kind = self.transform
@@ -129,6 +158,78 @@ def _apply(M: np.ndarray, a: np.ndarray, axis: int) -> np.ndarray:
     return a @ M.T
 
 
+@numba.njit(cache=True)
+def _thomas(b: np.ndarray, lower: np.ndarray, upper: np.ndarray, inv: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """Solve the tridiagonal systems along axis 1 of ``b`` ``(batch, n_line, n_mode)``.
+
+    ``lower[j]`` is the coefficient of ``phi[j - 1]`` in row ``j``; ``upper[j, k]``
+    and ``inv[j, k]`` are the precomputed Thomas factors of mode ``k`` (the
+    normalised upper coefficient and the inverse pivot).
+    """
+    nb, n, m = b.shape
+    out = np.empty((nb, n, m))
+    for p in range(nb):
+        for k in range(m):
+            out[p, 0, k] = b[p, 0, k] * inv[0, k]
+        for j in range(1, n):
+            a = lower[j]
+            for k in range(m):
+                out[p, j, k] = (b[p, j, k] - a * out[p, j - 1, k]) * inv[j, k]
+        for j in range(n - 2, -1, -1):
+            for k in range(m):
+                out[p, j, k] -= upper[j, k] * out[p, j + 1, k]
+    return out
+
+
+class _LineSolver:
+    """Exact solves of ``(A + lam[k] I) x = b`` along one direction, one system per mode ``k``.
+
+    ``A`` is the tridiagonal 1-D operator of that direction (non-periodic). Modes
+    whose system is singular (``lam[k] = 0`` with no Dirichlet side) are solved
+    with the zero-mean pseudo-inverse from ``A``'s eigenvectors.
+    """
+
+    def __init__(self, faces: np.ndarray, sides: tuple[Side, Side], lam: np.ndarray) -> None:
+        A = operator_1d(faces, sides).tocsr()
+        n = A.shape[0]
+        diag = A.diagonal()
+        lower = np.zeros(n)
+        lower[1:] = A.diagonal(-1)
+        up = np.zeros(n)
+        up[:-1] = A.diagonal(1)
+        scale = np.abs(diag).max()
+        self.singular = np.flatnonzero(np.abs(lam) < 1e-10 * scale) if "dirichlet" not in sides else np.zeros(0, int)
+        shifted = lam.copy()
+        shifted[self.singular] = -scale  # any regular system; these modes are overwritten
+        m = lam.size
+        upper = np.zeros((n, m))
+        inv = np.zeros((n, m))
+        den = diag[0] + shifted
+        for j in range(n):
+            if j > 0:
+                den = diag[j] + shifted - lower[j] * upper[j - 1]
+            inv[j] = 1.0 / den
+            upper[j] = up[j] * inv[j]
+        self.lower, self.upper, self.inv = lower, upper, inv
+        self.pseudo_inverse = None
+        if self.singular.size:
+            d = _Diagonalisation1D.build(faces, sides, "dense")
+            zero = np.abs(d.eigenvalues) < 1e-10 * scale
+            ilam = np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, d.eigenvalues))
+            self.pseudo_inverse = (d.backward_matrix * ilam[None, :]) @ d.forward_matrix
+
+    def solve(self, b: np.ndarray, line_axis: int) -> np.ndarray:
+        """Solve along ``line_axis`` (-2 or -1) of ``b`` ``(..., nx, ny)``; modes along the other."""
+        view = b if line_axis == -2 else np.swapaxes(b, -1, -2)
+        shape = view.shape
+        flat = view.reshape(-1, shape[-2], shape[-1])
+        out = _thomas(flat, self.lower, self.upper, self.inv)
+        if self.pseudo_inverse is not None:
+            out[:, :, self.singular] = np.einsum("ij,bjk->bik", self.pseudo_inverse, flat[:, :, self.singular])
+        out = out.reshape(shape)
+        return out if line_axis == -2 else np.swapaxes(out, -1, -2)
+
+
 class PoissonSolver:
     """Exact solver of ``D G phi = b`` on ``grid`` with the given boundary sides.
 
@@ -137,8 +238,10 @@ class PoissonSolver:
         x_sides: conditions on the (left, right) faces; default: inlet (Neumann)
             and zero-pressure outlet (Dirichlet).
         y_sides: conditions on the (bottom, top) faces; default: walls (Neumann).
-        method: ``"auto"`` (transforms where the spacing is uniform) or
-            ``"dense"`` (eigenvectors everywhere; for testing).
+        method: ``"auto"`` (transforms where the spacing is uniform, tridiagonal
+            line solves along a stretched non-periodic direction), ``"lines"``
+            (line solves, but no transforms) or ``"dense"`` (eigenvectors in both
+            directions; for testing).
 
     With no Dirichlet side the operator is singular (constants); the solver then
     returns the solution with zero weighted mean, which is exact when ``b`` has
@@ -147,19 +250,49 @@ class PoissonSolver:
 
     def __init__(self, grid: Grid, x_sides: tuple[Side, Side] = ("neumann", "dirichlet"),
                  y_sides: tuple[Side, Side] = ("neumann", "neumann"),
-                 method: Literal["auto", "dense"] = "auto") -> None:
+                 method: Literal["auto", "dense", "lines"] = "auto") -> None:
+        if method not in ("auto", "dense", "lines"):
+            raise ValueError(f"method must be 'auto', 'dense' or 'lines', not {method!r}")
         self.grid = grid
         self.x_sides, self.y_sides = tuple(x_sides), tuple(y_sides)
-        self._x = _Diagonalisation1D.build(grid.xf, self.x_sides, method)
-        self._y = _Diagonalisation1D.build(grid.yf, self.y_sides, method)
-        lam = self._x.eigenvalues[:, None] + self._y.eigenvalues[None, :]
-        scale = np.abs(lam).max()
-        singular = np.abs(lam) < 1e-10 * scale
-        # the (at most one) zero mode is the constant; projecting it out is exact
-        self._inverse_eigenvalues = np.where(singular, 0.0, 1.0 / np.where(singular, 1.0, lam))
+        faces, sides = (grid.xf, grid.yf), (self.x_sides, self.y_sides)
+        fast = [method == "auto" and np.allclose(np.diff(f), np.diff(f)[0], rtol=1e-10) and s in _TRANSFORMS
+                for f, s in zip(faces, sides)]
+        # line direction: a non-periodic one without a fast transform (the larger one if both
+        # qualify, so the dense products run along the smaller); None: diagonalise both
+        candidates = [d for d in (0, 1) if "periodic" not in sides[d] and not fast[d]]
+        if method == "dense" or not candidates:
+            self.line_axis: int | None = None
+        else:
+            self.line_axis = max(candidates, key=lambda d: (grid.shape[d], -d))
+        if self.line_axis is None:
+            self._x = _Diagonalisation1D.build(grid.xf, self.x_sides, method if method != "lines" else "dense")
+            self._y = _Diagonalisation1D.build(grid.yf, self.y_sides, method if method != "lines" else "dense")
+            lam = self._x.eigenvalues[:, None] + self._y.eigenvalues[None, :]
+            scale = np.abs(lam).max()
+            singular = np.abs(lam) < 1e-10 * scale
+            # the (at most one) zero mode is the constant; projecting it out is exact
+            self._inverse_eigenvalues = np.where(singular, 0.0, 1.0 / np.where(singular, 1.0, lam))
+            return
+        s = 1 - self.line_axis  # spectral direction
+        self._spectral = _Diagonalisation1D.build(faces[s], sides[s], "auto" if fast[s] else "dense")
+        self._lines = _LineSolver(faces[self.line_axis], sides[self.line_axis], self._spectral.eigenvalues)
+
+    @property
+    def method(self) -> str:
+        """How this solver runs: ``"transforms"``, ``"dense"`` (both diagonalised) or ``"lines along x|y"``."""
+        if self.line_axis is not None:
+            return "lines along " + "xy"[self.line_axis]
+        dense = self._x.transform is None or self._y.transform is None
+        return "dense" if dense else "transforms"
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """``phi`` with ``D G phi = rhs``; ``rhs`` is ``(..., nx, ny)``."""
+        if self.line_axis is not None:
+            spectral_axis = -1 if self.line_axis == 0 else -2
+            hat = self._spectral.forward_sparse(rhs, spectral_axis)
+            phi_hat = self._lines.solve(hat, -2 if self.line_axis == 0 else -1)
+            return self._spectral.backward(phi_hat, spectral_axis)
         hat = self._y.forward(self._x.forward(rhs, -2), -1)
         hat *= self._inverse_eigenvalues
         return self._y.backward(self._x.backward(hat, -2), -1)
