@@ -88,6 +88,27 @@ def test_gslf_stage_switch_relabels_the_buffer(tmp_path):
     assert {r["stage"] for r in evals} == {"thrust", "lf"}
     for r in evals:  # the trained-on return, and every stage's return, plus the true objectives
         assert float(r["test_return"]) == pytest.approx(float(r[f"test_return_{r['stage']}"]))
+        assert float(r["test_return_min"]) <= float(r["test_return"]) <= float(r["test_return_max"])
         assert "test_thrust_sum" in r and "test_efficiency_final" in r
     with open(run / "metrics.csv", newline="") as f:
         assert {"thrust", "lf"} >= {r["stage"] for r in csv.DictReader(f)}
+
+
+def test_eval_summary_min_max_follow_the_stage_in_force():
+    """Under a schedule, test_return and its min/max are all of the trained-on reward."""
+    from aptrl.training.evaluator import summarize
+
+    keys = ("thrust", "power")
+    eps = [
+        {"rewards": np.array([10.0, 10.0]), "physics": np.array([[1.0, 3.0], [2.0, 1.0]]), "failed": False},
+        {"rewards": np.array([-5.0]), "physics": np.array([[4.0, 1.0]]), "failed": False},
+    ]
+    out = summarize(eps, keys, ("thrust", "lf"), None, primary="lf")
+    # lf returns: (1-3)+(2-1) = -1 and 4-1 = 3
+    assert (out["test_return"], out["test_return_min"], out["test_return_max"]) == (1.0, -1.0, 3.0)
+    assert out["test_return_env"] == 7.5 and out["test_return_thrust"] == 3.5
+    assert out["test_thrust_sum"] == 3.5 and out["test_power_final"] == 1.0
+    plain = summarize(eps, keys)
+    assert (plain["test_return"], plain["test_return_min"], plain["test_return_max"]) == (7.5, -5.0, 20.0)
+    with pytest.raises(ValueError, match="primary reward 'gs'"):
+        summarize(eps, keys, ("thrust",), None, primary="gs")

@@ -83,11 +83,30 @@ def summarize(
     physics_keys: tuple[str, ...],
     rewards: tuple[str, ...] = (),
     constants: Any = None,
+    primary: str | None = None,
 ) -> dict[str, float]:
-    """Mean/min/max test return; per physical quantity the mean per-episode sum and final
-    value (e.g. total thrust, episode efficiency); for each named reward of a GSLF schedule
-    the mean return it gives the same trajectories (``test_return_<name>``)."""
-    returns = np.array([ep["rewards"].sum() for ep in episodes])
+    """Test return (mean, min, max over the episodes); per physical quantity the mean
+    per-episode sum and final value (e.g. total thrust, episode efficiency); for each
+    named reward of a GSLF schedule the mean return it gives the same trajectories
+    (``test_return_<name>``).
+
+    ``test_return`` and its min/max are the returns under ``primary`` (one of
+    ``rewards``: the stage in force) when given, else under the env's own reward;
+    with ``primary`` the env's own mean return is ``test_return_env``.
+    """
+    env_returns = np.array([ep["rewards"].sum() for ep in episodes])
+    per_name: dict[str, np.ndarray] = {}
+    if rewards:
+        from aptrl.envs.rewards import reward_fn
+
+        for name in rewards:
+            fn = reward_fn(name, constants)
+            per_name[name] = np.array(
+                [fn({k: ep["physics"][:, i] for i, k in enumerate(physics_keys)}).sum() for ep in episodes]
+            )
+    if primary is not None and primary not in per_name:
+        raise ValueError(f"primary reward {primary!r} is not one of the reported rewards {tuple(per_name)}")
+    returns = env_returns if primary is None else per_name[primary]
     out: dict[str, float] = {
         "test_return": float(returns.mean()),
         "test_return_min": float(returns.min()),
@@ -95,18 +114,15 @@ def summarize(
         "test_length": float(np.mean([len(ep["rewards"]) for ep in episodes])),
         "test_failed": float(sum(1 for ep in episodes if ep["failed"])),
     }
+    if primary is not None:
+        out["test_return_env"] = float(env_returns.mean())
     for i, key in enumerate(physics_keys):
         out[f"test_{key}_sum"] = float(np.mean([ep["physics"][:, i].sum() for ep in episodes]))
         out[f"test_{key}_final"] = float(
             np.mean([ep["physics"][-1, i] if len(ep["physics"]) else np.nan for ep in episodes])
         )
-    if rewards:
-        from aptrl.envs.rewards import reward_fn
-
-        for name in rewards:
-            fn = reward_fn(name, constants)
-            per_ep = [fn({k: ep["physics"][:, i] for i, k in enumerate(physics_keys)}).sum() for ep in episodes]
-            out[f"test_return_{name}"] = float(np.mean(per_ep))
+    for name, values in per_name.items():
+        out[f"test_return_{name}"] = float(values.mean())
     return out
 
 
@@ -156,7 +172,8 @@ def evaluator_main(setup: EvalSetup, requests: Any, results: Any) -> None:
             break
         actor.load_flat_weights(req.weights)
         episodes = run_episodes(env, actor, info, seeds)
-        summary = summarize(episodes, info.physics_keys, setup.rewards, setup.constants)
+        primary = req.stage if setup.rewards else None  # the reward being trained on
+        summary = summarize(episodes, info.physics_keys, setup.rewards, setup.constants, primary)
         if setup.episodes_dir:
             meta = {"interactions": req.interactions, "updates": req.updates, "version": req.version}
             path = Path(setup.episodes_dir) / f"eval_{req.index:05d}.npz"

@@ -318,8 +318,6 @@ class Trainer:
                 "stage": req.stage,
                 **summary,
             }
-            if self.reward_schedule is not None:  # the return under the reward being trained on
-                row["test_return"] = summary[f"test_return_{req.stage}"]
             self.eval_log.write(row)
             self.latest_test_return = float(row["test_return"])
             self._tb_scalars({"eval/" + k: v for k, v in summary.items()}, req.interactions)
