@@ -205,6 +205,14 @@ def test_cli_rejects_bad_input(tmp_path):
         main(["train", "target", "--no-such-flag", "1"])
 
 
+def test_python_dash_m_runs_the_cli():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "aptrl", "--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "train" in out.stdout
+
+
 def test_existing_run_folder_is_not_overwritten(tmp_path):
     Trainer(config(tmp_path, interactions=100, strategy="st", workers=1)).run()
     with pytest.raises(FileExistsError, match="already holds a run"):
