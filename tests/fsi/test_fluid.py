@@ -11,26 +11,30 @@ CHANNEL = FlowBoundaries(velocity=(0.1, 0.0))
 
 
 def taylor_green_error(n: int, nu: float = 0.01, T: float = 1.0, cfl: float = 0.2,
-                       stretch: float = 0.0) -> float:
+                       stretch: float = 0.0, variable: bool = False) -> float:
     """Max error of ``u`` for the decaying Taylor-Green vortex on a periodic 2 pi box.
 
     Exact: ``u = cos x sin y F``, ``v = -sin x cos y F``, ``F = exp(-2 nu t)``; the
     nonlinear term is balanced by pressure, so advection errors are exercised.
     Time step proportional to h (fixed CFL), so the error measures space and time.
     ``stretch > 0`` maps the faces smoothly, ``x = xi + stretch sin xi``: spacing varying
-    by a factor ``(1 + stretch) / (1 - stretch)`` across the box.
+    by a factor ``(1 + stretch) / (1 - stretch)`` across the box. ``variable``
+    alternates steps of 1.5 and 0.5 times the nominal one (variable-step AB2).
     """
     xi = np.linspace(0, 2 * np.pi, n + 1)
     faces = xi + stretch * np.sin(xi)
     grid = Grid(faces, faces.copy())
     steps = int(np.ceil(T / (cfl * grid.dx.min())))
-    fluid = FluidSolver(grid, nu, T / steps, PERIODIC)
+    steps += steps % 2  # whole pairs of variable steps
     X, Y = grid.u_points()
     u0 = np.cos(X) * np.sin(Y)
     Xv, Yv = grid.v_points()
+    fluid = FluidSolver(grid, nu, T / steps, PERIODIC)
     fluid.state = fluid.initial_state(u0, -np.sin(Xv) * np.cos(Yv))
-    for _ in range(steps):
-        fluid.step()
+    for k in range(steps):
+        dt = fluid.dt * ((1.5 if k % 2 == 0 else 0.5) if variable else 1.0)
+        fluid.finish_step(*fluid.project(*fluid.predict(dt)), dt)
+    assert fluid.state.t == pytest.approx(T)
     return float(np.max(np.abs(fluid.u - u0 * np.exp(-2 * nu * T))))
 
 
@@ -47,6 +51,13 @@ def test_taylor_green_second_order_on_a_stretched_grid():
     errors = [taylor_green_error(n, stretch=0.25) for n in (32, 64, 128)]
     orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
     assert np.all(orders >= 1.9), (errors, orders)  # measured 2.5 and 2.2
+
+
+def test_taylor_green_second_order_with_variable_steps():
+    """AB2 with the step-ratio weights stays second order when dt alternates 1.5 / 0.5."""
+    errors = [taylor_green_error(n, variable=True) for n in (32, 64, 128)]
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert np.all(orders >= 1.9), (errors, orders)
 
 
 CHANNEL_GRIDS = {

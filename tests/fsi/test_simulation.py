@@ -106,6 +106,33 @@ def test_a_coupling_that_cannot_converge_is_reported():
     assert info.value.quantity == "coupling_residual"
 
 
+def test_fast_flow_splits_a_step_into_sub_steps():
+    """Past substep_cfl a step is split; it ends at t + dt, on the prescribed root, and
+    its thrust and power stay those of the unsplit step (time means of the sub-steps)."""
+    def run(config):
+        sim = FinRaySimulation(config)
+        out = [sim.step(sinusoid((k + 1) * config.dt)) for k in range(80)]
+        return sim, out
+
+    plain_sim, plain = run(COARSE)
+    split_sim, split = run(dataclasses.replace(COARSE, substep_cfl=1e-3, max_substeps=2))
+    assert {r.substeps for r in plain} == {1} and {r.substeps for r in split} == {2}
+    assert split_sim.time == pytest.approx(80 * COARSE.dt, rel=1e-12)
+    np.testing.assert_allclose(split[-1].positions[0], COARSE.motion.root_state(split_sim.time).position)
+    for key in ("thrust", "power"):
+        a = np.array([getattr(r, key) for r in plain[30:]])
+        b = np.array([getattr(r, key) for r in split[30:]])
+        assert abs(b.mean() - a.mean()) <= 0.03 * np.abs(a).mean(), key  # a dt-halving difference
+    s = split_sim.fluid.state
+    assert np.max(np.abs(split_sim.fluid.divergence(s.u, s.v))) < 1e-10
+
+
+@pytest.mark.parametrize(("field", "value"), [("substep_cfl", 0.0), ("substep_cfl", 0.9), ("max_substeps", 0)])
+def test_bad_sub_step_settings_are_rejected(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(COARSE, **{field: value})
+
+
 def _cycle_means(config: FinRayConfig, cycles: int, epsilon=lambda t: 0.0):
     """Mean thrust, fluid power and actuator power over each of ``cycles`` cycles."""
     sim = FinRaySimulation(config)

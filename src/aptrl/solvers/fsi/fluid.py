@@ -259,7 +259,8 @@ class FlowState:
         u, v: face velocities with ``G`` ghost layers, ``(nx+1+2G, ny+2G)`` / ``(nx+2G, ny+1+2G)``.
         phi: last projection potential ``dt p / rho`` at cell centres.
         rhs_u, rhs_v: ``N(u^{n-1})`` for Adams-Bashforth, or ``None`` before the first step.
-        t: time (s); step: steps taken.
+        t: time (s); step: steps taken; dt: the time step that led to this level
+        (0 before the first step): the AB2 step ratio and the pressure scale use it.
     """
 
     u: np.ndarray
@@ -269,11 +270,12 @@ class FlowState:
     rhs_v: np.ndarray | None = None
     t: float = 0.0
     step: int = 0
+    dt: float = 0.0
 
     def copy(self) -> FlowState:
         copy = lambda a: None if a is None else a.copy()
         return FlowState(self.u.copy(), self.v.copy(), self.phi.copy(), copy(self.rhs_u),
-                         copy(self.rhs_v), self.t, self.step)
+                         copy(self.rhs_v), self.t, self.step, self.dt)
 
 
 class FluidSolver:
@@ -282,7 +284,8 @@ class FluidSolver:
     Args:
         grid: the grid.
         nu: kinematic viscosity (m^2/s).
-        dt: time step (s), fixed (it keeps the AB2 coefficients constant).
+        dt: the nominal time step (s); :meth:`predict` and :meth:`finish_step` take
+            another for a step (sub-stepping), with variable-step AB2 coefficients.
         boundaries: the boundary conditions.
         rho: fluid density (kg/m^3), for pressure and forces.
     """
@@ -335,7 +338,7 @@ class FluidSolver:
     @property
     def pressure(self) -> np.ndarray:
         """Pressure at cell centres (Pa), from the last projection."""
-        return self.rho * self.state.phi / self.dt
+        return self.rho * self.state.phi / (self.state.dt or self.dt)
 
     # -- boundary conditions ------------------------------------------------------------------
     def _set_boundary_faces(self, u: np.ndarray, v: np.ndarray) -> None:
@@ -393,17 +396,22 @@ class FluidSolver:
                       *self._iu, *self._jv)
         return ru, rv
 
-    def predict(self) -> tuple[np.ndarray, np.ndarray]:
-        """``u*``: AB2 explicit momentum step without pressure (Euler on the first step).
+    def predict(self, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``u*``: AB2 explicit momentum step of ``dt`` (default: the nominal) without
+        pressure (Euler on the first step).
 
+        With a step ratio ``r = dt / dt_prev`` the AB2 weights are ``1 + r/2`` and
+        ``-r/2`` (second order for variable steps; 3/2, -1/2 at ``r = 1``).
         Post-condition: boundary faces hold their boundary values; the outlet face
         is convected (``d u/d t + U_c d u/d x = 0``). Records ``N(u^n)`` as the AB2
         history of the next step, so it is called exactly once per step.
         """
-        s, dt = self.state, self.dt
+        s = self.state
+        dt = self.dt if dt is None else float(dt)
         ru, rv = self.momentum_rhs(s.u, s.v)
         first = s.rhs_u is None
-        c_new, c_old = (1.0, 0.0) if first else (1.5, -0.5)
+        r = dt / (s.dt or dt)
+        c_new, c_old = (1.0, 0.0) if first else (1.0 + 0.5 * r, -0.5 * r)
         old_u, old_v = (ru, rv) if first else (s.rhs_u, s.rhs_v)
         us, vs = s.u.copy(), s.v.copy()
         _advance(us, s.u, ru, old_u, dt, c_new, c_old)
@@ -470,11 +478,12 @@ class FluidSolver:
         vg[..., G:-G, G:-G] = v
         return ug, vg
 
-    def finish_step(self, u: np.ndarray, v: np.ndarray, phi: np.ndarray) -> None:
-        """Accept the projected velocity as time level ``n + 1``."""
+    def finish_step(self, u: np.ndarray, v: np.ndarray, phi: np.ndarray, dt: float | None = None) -> None:
+        """Accept the projected velocity as time level ``n + 1``, a step ``dt`` (default: nominal) on."""
         s = self.state
         s.u, s.v, s.phi = u, v, phi
-        s.t += self.dt
+        s.dt = self.dt if dt is None else float(dt)
+        s.t += s.dt
         s.step += 1
 
     def step(self) -> None:
@@ -482,11 +491,11 @@ class FluidSolver:
         self.finish_step(*self.project(*self.predict()))
 
     # -- diagnostics --------------------------------------------------------------------------
-    def cfl(self) -> float:
-        """Advective Courant number ``dt max(|u|/dx + |v|/dy)`` over the cells."""
+    def cfl(self, dt: float | None = None) -> float:
+        """Advective Courant number ``dt max(|u|/dx + |v|/dy)`` over the cells (default: nominal dt)."""
         u = np.maximum(np.abs(self.u[1:]), np.abs(self.u[:-1])) * self._inv_dx[:, None]
         v = np.maximum(np.abs(self.v[:, 1:]), np.abs(self.v[:, :-1])) * self._inv_dy[None, :]
-        return self.dt * float(np.max(u + v))
+        return (self.dt if dt is None else dt) * float(np.max(u + v))
 
     def vorticity(self) -> np.ndarray:
         """``dv/dx - du/dy`` at the cell corners, ``(nx + 1, ny + 1)`` (ghosts filled first)."""

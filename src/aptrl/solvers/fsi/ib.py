@@ -227,11 +227,12 @@ class Markers:
 
 
 # -- the fluid response A = dt/rho J P S ----------------------------------------------------------
-def exact_fluid_matrix(fluid: FluidSolver, markers: Markers) -> np.ndarray:
-    """``A = dt/rho J P S`` column by column, ``2N`` pressure solves in one batch."""
+def exact_fluid_matrix(fluid: FluidSolver, markers: Markers, dt: float | None = None) -> np.ndarray:
+    """``A = dt/rho J P S`` column by column, ``2N`` pressure solves in one batch (default: nominal dt)."""
     n2 = 2 * markers.size
     unit = np.eye(n2).reshape(n2, markers.size, 2)
-    fu, fv = zip(*(markers.spread(f, fluid.dt / fluid.rho) for f in unit), strict=True)
+    scale = (fluid.dt if dt is None else dt) / fluid.rho
+    fu, fv = zip(*(markers.spread(f, scale) for f in unit), strict=True)
     pu, pv, _ = fluid.project(np.stack(fu), np.stack(fv))
     return np.stack([markers.interpolate(a, b).ravel() for a, b in zip(pu, pv, strict=True)],
                     axis=1)
@@ -301,10 +302,10 @@ class LatticeGreensFunction:
                 self.responses[c, d, at[0]:at[0] + field.shape[0],
                                at[1]:at[1] + field.shape[1]] = field
 
-    def fluid_matrix(self, markers: Markers) -> np.ndarray:
+    def fluid_matrix(self, markers: Markers, dt: float | None = None) -> np.ndarray:
         """Approximate ``A = dt/rho J P S`` for ``markers`` (exact up to boundary images)."""
         dx, dy = markers.grid.core_spacing
-        scale = self.fluid.dt / (self.fluid.rho * dx * dy)
+        scale = (self.fluid.dt if dt is None else dt) / (self.fluid.rho * dx * dy)
         return _lattice_matrix(markers.first, markers.kernel, markers.weights,
                                self.responses, self.centre, scale)
 
@@ -355,29 +356,36 @@ class StrongCoupling:
         self.tolerance, self.max_iterations = float(tolerance), int(max_iterations)
         self.refresh_distance, self.exact = float(refresh_distance), bool(exact)
         dx, dy = fluid.grid.core_spacing
-        #: slip per unit force (m/s per N/m^2)
-        self.alpha = float(regularisation) * fluid.dt / (fluid.rho * np.sqrt(dx * dy))
+        #: slip per unit force and unit time step (m/s per N/m^2 per s): alpha = dt * this
+        self.alpha_per_dt = float(regularisation) / (fluid.rho * np.sqrt(dx * dy))
         self._green = None if exact else LatticeGreensFunction(fluid)
         self._reference_points: np.ndarray | None = None
         self._fluid_matrix: np.ndarray | None = None
         self.assemblies = 0  # how often A was (re)built, for cost accounting
 
-    def fluid_matrix(self, markers: Markers) -> np.ndarray:
-        """``A`` for ``markers``, reused while the points stay within ``refresh_distance``."""
+    @property
+    def alpha(self) -> float:
+        """Slip per unit force at the nominal time step (m/s per N/m^2)."""
+        return self.alpha_per_dt * self.fluid.dt
+
+    def fluid_matrix(self, markers: Markers, dt: float | None = None) -> np.ndarray:
+        """``A`` for ``markers`` and step ``dt`` (default: nominal), reused while the points
+        stay within ``refresh_distance`` (``A`` is linear in ``dt``: stored per unit step)."""
         ref = self._reference_points
         dx, _ = markers.grid.core_spacing
         if (ref is None or ref.shape != markers.points.shape
                 or np.max(np.abs(markers.points - ref)) > self.refresh_distance * dx):
-            self._fluid_matrix = (exact_fluid_matrix(self.fluid, markers) if self.exact
-                                  else self._green.fluid_matrix(markers))
+            self._fluid_matrix = (exact_fluid_matrix(self.fluid, markers, 1.0) if self.exact
+                                  else self._green.fluid_matrix(markers, 1.0))
             self._reference_points = markers.points.copy()
             self.assemblies += 1
-        return self._fluid_matrix
+        return (self.fluid.dt if dt is None else dt) * self._fluid_matrix
 
     def solve(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
               u_free: np.ndarray, mobility: np.ndarray | None = None,
-              initial_force: np.ndarray | None = None) -> CouplingResult:
-        """Force and end-of-step velocity for the predicted (ghosted) ``u*, v*``.
+              initial_force: np.ndarray | None = None, dt: float | None = None) -> CouplingResult:
+        """Force and end-of-step velocity for the predicted (ghosted) ``u*, v*`` of a step ``dt``
+        (default: the fluid's nominal step).
 
         Args:
             u_star, v_star: predicted velocity (ghosted), before forcing and projection.
@@ -391,7 +399,8 @@ class StrongCoupling:
                 ``M`` (~1e-2) that usually meets the tolerance without a correction.
         """
         fluid, n2 = self.fluid, 2 * markers.size
-        scale = fluid.dt / fluid.rho
+        dt = fluid.dt if dt is None else float(dt)
+        scale = dt / fluid.rho
         force = np.zeros(n2)
         if initial_force is not None:
             force = initial_force.ravel().astype(float)
@@ -399,8 +408,8 @@ class StrongCoupling:
             u_star, v_star = u_star + du, v_star + dv
         u, v, phi = fluid.project(u_star, v_star)
         C = np.zeros((n2, n2)) if mobility is None else mobility
-        alpha = self.alpha
-        lu = scipy.linalg.lu_factor(self.fluid_matrix(markers) + C + alpha * np.eye(n2))
+        alpha = self.alpha_per_dt * dt
+        lu = scipy.linalg.lu_factor(self.fluid_matrix(markers, dt) + C + alpha * np.eye(n2))
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - markers.interpolate(u, v).ravel()
         for iteration in range(self.max_iterations + 1):

@@ -114,7 +114,16 @@ class FinRayConfig:
     max_slip: float = 1e-3
     """Slip after the last pass beyond which the step is declared diverged (m/s)."""
     max_cfl: float = 0.8
-    """CFL bound of the explicit advection step."""
+    """CFL bound of the explicit advection step (per sub-step)."""
+    substep_cfl: float = 0.5
+    """Advective CFL number (at ``dt``) beyond which a numerical step is split into
+    ``ceil(CFL / substep_cfl)`` equal sub-steps, so the explicit advection stays stable
+    when the flow speeds up (large root offsets whip the tip to ~6 v, the flow round
+    it to ~10 v: measured CFL 0.8-0.95 at dt for epsilon0 >= 0.005, and a blow-up at
+    step 3927 of such a case without sub-steps). The offset is interpolated linearly
+    over the sub-steps; thrust and power are their time means."""
+    max_substeps: int = 8
+    """Sub-steps per numerical step at most; beyond it ``max_cfl`` decides."""
     refresh_distance: float = 0.0
     """Cells a point may move before the coupling preconditioner is reassembled."""
 
@@ -127,6 +136,10 @@ class FinRayConfig:
                              "[0.6, 1.5] (n_elements ~ cells_per_length)")
         if self.max_coupling_passes < 1:
             raise ValueError("max_coupling_passes must be >= 1")
+        if not 0.0 < self.substep_cfl <= self.max_cfl:
+            raise ValueError(f"substep_cfl must be in (0, max_cfl = {self.max_cfl}], got {self.substep_cfl}")
+        if self.max_substeps < 1:
+            raise ValueError(f"max_substeps must be >= 1, got {self.max_substeps}")
 
     @property
     def reynolds(self) -> float:
@@ -156,8 +169,9 @@ class StepResult:
             the fluid downstream, i.e. is propelled upstream.
         power: ``sum ds F . V`` (W/m), power delivered by the ray to the fluid.
         positions, velocities: ``(n+1, 2)`` ray nodes at the end of the step.
-        iterations: coupling corrections in the last pass; passes: structure
-            linearisations used; slip: final ray-fluid slip (m/s).
+        iterations: coupling corrections in the last pass (summed over sub-steps);
+            passes: structure linearisations used (most in a sub-step); slip: final
+            ray-fluid slip (m/s, largest over sub-steps); substeps: sub-steps taken.
     """
 
     time: float
@@ -168,6 +182,7 @@ class StepResult:
     iterations: int
     passes: int
     slip: float
+    substeps: int = 1
 
 
 @dataclass(frozen=True)
@@ -225,6 +240,7 @@ class FinRaySimulation:
         self._load = np.zeros((self.config.n_elements + 1, 2))
         self._previous_load = self._load
         self.step_index = 0
+        self._cfl: float | None = None  # CFL at dt after the last step (None: compute)
 
     @property
     def time(self) -> float:
@@ -241,42 +257,65 @@ class FinRaySimulation:
         self._load = state.load.copy()
         self._previous_load = state.previous_load.copy()
         self.step_index = state.step_index
+        self._cfl = None
 
     # -- one numerical step -------------------------------------------------------------------
     def step(self, epsilon: float) -> StepResult:
         """Advance one numerical step with the root offset ``epsilon`` at its end.
 
-        Raises :class:`SimulationDiverged` (state then invalid) on non-finite values,
-        a CFL number beyond ``max_cfl``, a coupling or structure failure, or a ray that
-        leaves the region where the immersed-boundary kernel fits.
+        The step is split into equal sub-steps when the flow's CFL number at ``dt``
+        exceeds ``substep_cfl`` (the config's note). Raises :class:`SimulationDiverged`
+        (state then invalid) on non-finite values, a CFL number beyond ``max_cfl``, a
+        coupling or structure failure, or a ray that leaves the region where the
+        immersed-boundary kernel fits.
         """
-        c, ray, fluid = self.config, self.ray, self.fluid
-        root = c.motion.root_state(self.time + c.dt)
+        c = self.config
+        if self._cfl is None:
+            self._cfl = self.fluid.cfl(c.dt)
+        k = min(c.max_substeps, max(1, int(np.ceil(self._cfl / c.substep_cfl - 1e-12))))
+        h = c.dt / k
+        start_epsilon = self.epsilon
+        thrust = power = slip = 0.0
+        iterations = passes = 0
+        for j in range(1, k + 1):
+            eps_j = start_epsilon + (float(epsilon) - start_epsilon) * j / k
+            sub_thrust, sub_power, sub_passes, sub_slip, sub_iterations = self._substep(h, eps_j)
+            thrust, power = thrust + sub_thrust / k, power + sub_power / k
+            passes, slip = max(passes, sub_passes), max(slip, sub_slip)
+            iterations += sub_iterations
+        self.epsilon = float(epsilon)
+        self.step_index += 1
+        return StepResult(
+            time=self.time,
+            thrust=thrust,
+            power=power,
+            positions=self.ray.positions.copy(),
+            velocities=self.ray.velocities.copy(),
+            iterations=iterations,
+            passes=passes,
+            slip=slip,
+            substeps=k,
+        )
+
+    def _substep(self, dt: float, epsilon: float) -> tuple[float, float, int, float, int]:
+        """Phases 1-6 over ``dt``: thrust, power, coupling passes, slip, corrections."""
+        ray, fluid = self.ray, self.fluid
+        root = self.config.motion.root_state(self.time + dt)
         try:
             markers = Markers.build(self.grid, ray.positions, ray.weights)
         except ValueError as error:
             raise SimulationDiverged(self.step_index, "ray_position") from error
-        u_star, v_star = fluid.predict()
-        result, passes, slip = self._couple(u_star, v_star, markers, root, float(epsilon))
-        fluid.finish_step(result.u, result.v, result.phi)
-        self._check(slip, result)
+        u_star, v_star = fluid.predict(dt)
+        result, passes, slip = self._couple(u_star, v_star, markers, root, epsilon, dt)
+        fluid.finish_step(result.u, result.v, result.phi, dt)
+        self._check(slip, result, dt)
         self._previous_load, self._load = self._load, -result.force
-        self.epsilon = float(epsilon)
-        self.step_index += 1
         ds, velocities = ray.weights[:, None], ray.velocities
-        return StepResult(
-            time=self.time,
-            thrust=float(np.sum(ds[:, 0] * result.force[:, 0])),
-            power=float(np.sum(ds * result.force * velocities)),
-            positions=ray.positions.copy(),
-            velocities=velocities.copy(),
-            iterations=result.iterations,
-            passes=passes,
-            slip=slip,
-        )
+        return (float(np.sum(ds[:, 0] * result.force[:, 0])), float(np.sum(ds * result.force * velocities)),
+                passes, slip, result.iterations)
 
     def _couple(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers, root,
-                epsilon: float) -> tuple[CouplingResult, int, float]:
+                epsilon: float, dt: float) -> tuple[CouplingResult, int, float]:
         """Phases 3-5: the coupled force and the structure step, Newton on the slip.
 
         Post-condition: the ray is at ``t + dt``; the returned flow meets the ray's
@@ -284,14 +323,16 @@ class FinRaySimulation:
         returned slip (<= ``slip_tolerance`` unless ``max_coupling_passes`` ran out).
         """
         c, ray = self.config, self.ray
-        # the load extrapolated over the step (phase 3 of the module doc)
-        start, load_ref = ray.get_state(), 2.0 * self._load - self._previous_load
+        # the load extrapolated linearly over the step (phase 3 of the module doc); the
+        # last step may have been longer or shorter (sub-steps)
+        ratio = dt / (self.fluid.state.dt or dt)
+        start, load_ref = ray.get_state(), self._load + ratio * (self._load - self._previous_load)
         try:
             for coupling_pass in range(1, c.max_coupling_passes + 1):
-                u_free, mobility = ray.mobility(c.dt, root, epsilon, load_ref=load_ref)
+                u_free, mobility = ray.mobility(dt, root, epsilon, load_ref=load_ref)
                 result = self.coupling.solve(u_star, v_star, markers, u_free, mobility,
-                                             initial_force=-load_ref)
-                ray.step(c.dt, root, epsilon, -result.force)  # load: the fluid on the ray
+                                             initial_force=-load_ref, dt=dt)
+                ray.step(dt, root, epsilon, -result.force)  # load: the fluid on the ray
                 slip = float(np.max(np.abs(ray.velocities - result.body_velocity)))
                 if slip <= c.slip_tolerance or coupling_pass == c.max_coupling_passes:
                     return result, coupling_pass, slip
@@ -306,14 +347,15 @@ class FinRaySimulation:
             raise SimulationDiverged(self.step_index, "nan") from error
         raise AssertionError("unreachable: max_coupling_passes >= 1 (checked by the config)")
 
-    def _check(self, slip: float, result: CouplingResult) -> None:
+    def _check(self, slip: float, result: CouplingResult, dt: float) -> None:
         """Post-conditions of a step; raise rather than continue from garbage.
 
         A non-finite velocity anywhere makes the CFL number non-finite, so the one
         reduction over the flow checks both.
         """
         c = self.config
-        cfl = self.fluid.cfl()
+        cfl = self.fluid.cfl(dt)
+        self._cfl = cfl * c.dt / dt  # at the nominal step: decides the next step's sub-steps
         if not (np.isfinite(cfl) and np.all(np.isfinite(result.force))):
             raise SimulationDiverged(self.step_index, "nan")
         if not cfl <= c.max_cfl:
