@@ -49,6 +49,21 @@ def test_partial_grid_resumes(tmp_path, monkeypatch):
         grid_search(tmp_path, {**FAST, "cycles": 0.04}, epsilon0=(0.001,), phi_deg=(0.0,), progress=False)
 
 
+def test_retry_failed_reruns_only_the_diverged_cases(tmp_path, monkeypatch):
+    grid_search(tmp_path, FAST, epsilon0=(0.001,), phi_deg=(0.0, 90.0), progress=False)
+    spoilt = tmp_path / "cases" / "eps0.0010_phi090.json"
+    record = json.loads(spoilt.read_text())
+    assert record["git_commit"]  # which solver computed it
+    spoilt.write_text(json.dumps({**record, "failed": "simulation diverged at step 9: cfl"}))
+    calls = []
+    original = sinusoid.run_case
+    monkeypatch.setattr(sinusoid, "run_case", lambda c, kw, d=None: (calls.append(c), original(c, kw, d))[1])
+    grid_search(tmp_path, FAST, epsilon0=(0.001,), phi_deg=(0.0, 90.0), progress=False)
+    assert calls == []  # a failed case is a result: not rerun by default
+    rows = grid_search(tmp_path, FAST, epsilon0=(0.001,), phi_deg=(0.0, 90.0), progress=False, retry_failed=True)
+    assert calls == [Case(0.001, 90.0)] and not any(r["failed"] for r in rows)
+
+
 def test_calibrate(tmp_path):
     with pytest.raises(FileNotFoundError, match="best.json"):
         calibrate(tmp_path)

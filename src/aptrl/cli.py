@@ -110,6 +110,7 @@ def cmd_baseline(argv: list[str]) -> int:
     p.add_argument("--env-kwargs", default="{}", help="JSON object of FinRay-v0 arguments (e.g. a coarser solver)")
     p.add_argument("--epsilon0", default=",".join(map(str, EPSILON0)), help="comma-separated amplitudes")
     p.add_argument("--phi", default=",".join(map(str, PHI_DEG)), help="comma-separated phases in degrees")
+    p.add_argument("--retry-failed", action="store_true", help="rerun the cases whose simulation diverged")
     args = p.parse_args(argv)
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
@@ -123,6 +124,7 @@ def cmd_baseline(argv: list[str]) -> int:
         tuple(float(e) for e in args.epsilon0.split(",")),
         tuple(float(x) for x in args.phi.split(",")),
         workers=args.workers,
+        retry_failed=args.retry_failed,
     )
     best = json.loads((__import__("pathlib").Path(args.out) / "best.json").read_text())
     if best:

@@ -44,6 +44,8 @@ def run_case(case: Case, env_kwargs: dict[str, Any], trajectory_dir: str | None 
     import aptrl  # noqa: F401  (registers the env ids in a worker process)
     from aptrl.envs.finray import FinRayEnv
 
+    from aptrl.training.rundir import git_commit
+
     env = FinRayEnv(**env_kwargs)
     c = env.config
     omega, phi = 2 * math.pi * c.motion.frequency, math.radians(case.phi_deg)
@@ -83,6 +85,7 @@ def run_case(case: Case, env_kwargs: dict[str, Any], trajectory_dir: str | None 
         "control_steps": len(data),
         "failed": failed,
         "seconds": time.perf_counter() - t0,
+        "git_commit": git_commit(),
     }
 
 
@@ -106,8 +109,13 @@ def grid_search(
     phi_deg: tuple[float, ...] = PHI_DEG,
     workers: int = 1,
     progress: bool = True,
+    retry_failed: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run every case not yet in ``out/cases`` (in parallel), then write the summary files."""
+    """Run every case not yet in ``out/cases`` (in parallel), then write the summary files.
+
+    ``retry_failed`` also reruns the cases whose simulation diverged (after a solver fix);
+    each case records the git commit that computed it.
+    """
     out = Path(out)
     env_kwargs = dict(env_kwargs or {})
     for sub in ("cases", "trajectories", "figures"):
@@ -125,10 +133,15 @@ def grid_search(
 
     meta.write_text(json.dumps({"kind": "baseline", "config": setup, **provenance()}, indent=2))
     cases = [Case(e, p) for e in epsilon0 for p in phi_deg]
-    todo = [c for c in cases if not (out / "cases" / f"{c.name}.json").exists()]
+    def needed(c: Case) -> bool:
+        path = out / "cases" / f"{c.name}.json"
+        return not path.exists() or (retry_failed and bool(json.loads(path.read_text())["failed"]))
+
+    todo = [c for c in cases if needed(c)]
     done = len(cases) - len(todo)
     if progress:
-        print(f"baseline: {len(cases)} cases, {done} already done, {len(todo)} to run on {workers} worker(s)")
+        retry = " (failed ones rerun)" if retry_failed else ""
+        print(f"baseline: {len(cases)} cases, {done} done{retry}, {len(todo)} to run on {workers} worker(s)")
     if todo:
         from aptrl.training.backends import single_threaded_children
 
