@@ -43,7 +43,6 @@ def run_case(case: Case, env_kwargs: dict[str, Any], trajectory_dir: str | None 
     """One episode with the sinusoidal offset; totals and efficiency (or the failure)."""
     import aptrl  # noqa: F401  (registers the env ids in a worker process)
     from aptrl.envs.finray import FinRayEnv
-
     from aptrl.training.rundir import git_commit
 
     env = FinRayEnv(**env_kwargs)
