@@ -38,10 +38,15 @@ known trait of diffuse-interface forces; sums over a control step (50 steps) ave
 it out. From the second cycle on, cycle means depend sensitively on small
 perturbations (separated wake at Re 3690).
 
-Cost (``benchmarks/fsi_step.py``, one core of the 2-core Xeon here): two pressure
-solves per step (the coupling warm-starts from the last force), plus the momentum
-kernel, one lattice-Green assembly and two structure Newton solves: 8.5 ms per step
-= 3.8 pressure solves, 33 s per 4000-step episode; on a uniform 6 L x 4 L grid of the
+Sub-steps: the advection is explicit, so when the flow speeds up (large root offsets
+whip the tip) a numerical step is split into equal sub-steps that keep the CFL number
+below ``substep_cfl`` (:class:`FinRayConfig`); the caller still sees one step of ``dt``.
+
+Cost (``benchmarks/fsi_step.py``, one core of this 2-core machine): two pressure
+solves per step (the coupling warm-starts from the last force; the second has a
+source near the ray only), plus the momentum kernel, one lattice-Green assembly and
+two structure Newton solves: 5.6 ms per step = 4.9 pressure solves of 1.13 ms,
+21.8 s per 4000-step episode without sub-steps; on a uniform 6 L x 4 L grid of the
 same spacing (DCT pressure solve) 3.8 ms, but that domain changes the first-cycle
 thrust by 10 %. The stretched-grid pressure solve is dense BLAS work:
 run one simulation per process with ``OPENBLAS_NUM_THREADS=1`` (as the training
