@@ -215,6 +215,24 @@ def _divergence(u, v, inv_dx, inv_dy, out):
 
 
 @numba.njit(cache=True)
+def _courant_rate(u, v, inv_dx, inv_dy):
+    """``max over cells of max|u faces|/dx + max|v faces|/dy`` (1/s) of ghosted ``u``, ``v``;
+    NaN if any velocity is NaN (so the blow-up check sees it)."""
+    nx, ny = inv_dx.size, inv_dy.size
+    rate = 0.0
+    for i in range(nx):
+        for j in range(ny):
+            a = max(abs(u[i + G, j + G]), abs(u[i + G + 1, j + G])) * inv_dx[i]
+            b = max(abs(v[i + G, j + G]), abs(v[i + G, j + G + 1])) * inv_dy[j]
+            r = a + b
+            if r != r:
+                return np.nan
+            if r > rate:
+                rate = r
+    return rate
+
+
+@numba.njit(cache=True)
 def _subtract_gradient(u, v, phi, inv_cx, inv_cy):
     """``u -= G phi`` on the interior faces of ghosted ``u``, ``v`` (in place);
     ``inv_c*[i]`` is 1 / the distance between the centres either side of face ``i``."""
@@ -493,9 +511,7 @@ class FluidSolver:
     # -- diagnostics --------------------------------------------------------------------------
     def cfl(self, dt: float | None = None) -> float:
         """Advective Courant number ``dt max(|u|/dx + |v|/dy)`` over the cells (default: nominal dt)."""
-        u = np.maximum(np.abs(self.u[1:]), np.abs(self.u[:-1])) * self._inv_dx[:, None]
-        v = np.maximum(np.abs(self.v[:, 1:]), np.abs(self.v[:, :-1])) * self._inv_dy[None, :]
-        return (self.dt if dt is None else dt) * float(np.max(u + v))
+        return (self.dt if dt is None else dt) * _courant_rate(self.state.u, self.state.v, self._inv_dx, self._inv_dy)
 
     def vorticity(self) -> np.ndarray:
         """``dv/dx - du/dy`` at the cell corners, ``(nx + 1, ny + 1)`` (ghosts filled first)."""
