@@ -271,6 +271,35 @@ def test_resume_continues_counters_and_logs(tmp_path):
         Trainer(config(tmp_path, out=str(bare), interactions=10), resume=True)
 
 
+@pytest.mark.parametrize("strategy", ["apt", "spt"])
+def test_time_limit_stops_a_run_normally(tmp_path, strategy):
+    """A wall-clock budget ends training like the interaction budget: final evaluation, finished."""
+    import json
+
+    from aptrl.training.trainer import resume
+
+    limit = 10.0  # counts the workers' start-up (seconds on a loaded machine)
+    cfg = config(tmp_path, strategy=strategy, interactions=10**9, time_limit=limit, step_cost=0.01,
+                 eval={"every": 0, "episodes": 1})
+    result = Trainer(cfg).run()
+    assert not result.interrupted and 0 < result.interactions < 10**9
+    assert limit <= result.wall_time < limit + 30.0
+    status = json.loads((Path(result.run_dir) / "status.json").read_text())
+    assert status["state"] == "finished" and status["stopped_by"] == "time_limit"
+    assert "time limit of 10 s reached" in (Path(result.run_dir) / "events.log").read_text()
+    assert len(read_csv(Path(result.run_dir) / "eval.csv")) == 1  # the final policy is evaluated
+    if strategy == "apt":  # resuming: the limit is a total, the earlier time counts
+        later = resume(result.run_dir, time_limit=result.wall_time + 8.0)
+        assert later.interactions > result.interactions and later.wall_time >= result.wall_time + 8.0
+
+
+def test_negative_time_limit_is_rejected(tmp_path):
+    from aptrl.config import ConfigError
+
+    with pytest.raises(ConfigError, match="time_limit"):
+        config(tmp_path, time_limit=-1.0)
+
+
 def test_apt_workers_pick_up_newer_weights(tmp_path):
     trainer = Trainer(
         config(tmp_path, strategy="apt", workers=2, interactions=800, step_cost=0.002, schedule={"publish_every": 2})

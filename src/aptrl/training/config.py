@@ -124,6 +124,10 @@ class TrainConfig:
     """Constants c1..c4 of r_GS (calibrate them with ``aptrl calibrate``; defaults are the paper's)."""
     interactions: int = 20000
     """Total environment steps (all workers together) to train for."""
+    time_limit: float = 0.0
+    """Wall-clock budget of the run in seconds (a resumed run's earlier time counts); 0: none.
+    Training stops at whichever of ``interactions`` and ``time_limit`` comes first, then
+    evaluates the final policy and finishes normally (``status.json`` says which)."""
     seed: int = 0
     """Master seed: networks, sampling, and each worker's env seed (seed + 1000 * (worker + 1))."""
     out: str = ""
@@ -165,6 +169,8 @@ class TrainConfig:
             raise ConfigError(f"strategy st uses one environment; got workers={self.workers} (use spt)")
         if self.interactions < 1:
             raise ConfigError(f"interactions must be >= 1, got {self.interactions}")
+        if not self.time_limit >= 0:
+            raise ConfigError(f"time_limit must be >= 0 seconds (0: none), got {self.time_limit}")
         if self.buffer_size < 1:
             raise ConfigError(f"buffer_size must be >= 1, got {self.buffer_size}")
         for name in ("step_cost", "step_cost_sigma"):

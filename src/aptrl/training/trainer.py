@@ -405,10 +405,18 @@ class Trainer:
         return ck / "checkpoint.pt"
 
     # ------------------------------------------------------------------ strategies
+    def _budget_left(self) -> bool:
+        """Interactions still to collect and wall time (``time_limit``) still left."""
+        limit = self.cfg.time_limit
+        if limit and time.perf_counter() - self.t_start >= limit:
+            self.stopped_by = "time_limit"
+            return False
+        return self.interactions < self.cfg.interactions
+
     def _run_apt(self) -> None:
         """Algorithm 2: workers free-running; the learner drains, updates, publishes."""
         chunk = self.cfg.schedule.update_chunk
-        while self.interactions < self.cfg.interactions:
+        while self._budget_left():
             self._ingest(self.backend.drain())
             n = min(self._allowed_updates(), chunk)
             if n > 0:
@@ -420,7 +428,7 @@ class Trainer:
     def _run_lockstep(self) -> None:
         """Algorithm 1 (ST) and its synchronous parallel version (SPT)."""
         n_i = self.cfg.schedule.collect_steps
-        while self.interactions < self.cfg.interactions:
+        while self._budget_left():
             remaining = self.cfg.interactions - self.interactions
             self.backend.release_steps(max(1, min(n_i, -(-remaining // self.n_workers))))
             while self.backend.pending() > 0:  # wait for the slowest environment
@@ -450,6 +458,7 @@ class Trainer:
             )
         )
         interrupted = False
+        self.stopped_by = "interactions"
         old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
         self.t_start = time.perf_counter() - self._wall_offset  # a resumed run continues its clock
         self.run_dir.status("running")
@@ -469,6 +478,8 @@ class Trainer:
                 self._run_apt()
             else:
                 self._run_lockstep()
+            if self.stopped_by == "time_limit":
+                self._log(f"time limit of {cfg.time_limit:g} s reached at {self.interactions} interactions")
             self.backend.close()
             if self._eval_index == 0 or self._last_eval_interactions != self.interactions:
                 self._submit_eval()  # the final policy is always evaluated
@@ -498,6 +509,7 @@ class Trainer:
             updates=self.agent.updates,
             wall_time=wall,
             final_test_return=self.latest_test_return,
+            **({} if interrupted else {"stopped_by": self.stopped_by}),
         )
         return TrainResult(
             self.run_dir.path, self.interactions, self.agent.updates, wall, self.latest_test_return, interrupted
@@ -536,9 +548,10 @@ def train(cfg: TrainConfig) -> TrainResult:
     return Trainer(cfg).run()
 
 
-def resume(run_dir: str | Path, interactions: int | None = None) -> TrainResult:
+def resume(run_dir: str | Path, interactions: int | None = None, time_limit: float | None = None) -> TrainResult:
     """Continue an interrupted (or finished) run from its checkpoint, optionally to a larger
-    interaction budget; the run folder's logs are appended to."""
+    interaction budget or wall-clock limit (total, earlier time included); the run folder's
+    logs are appended to."""
     import json
 
     meta = json.loads((Path(run_dir) / "config.json").read_text())
@@ -547,5 +560,7 @@ def resume(run_dir: str | Path, interactions: int | None = None) -> TrainResult:
     values["out"] = str(run_dir)
     if interactions is not None:
         values["interactions"] = interactions
+    if time_limit is not None:
+        values["time_limit"] = time_limit
     cfg = from_dict(TrainConfig, values)
     return Trainer(cfg, resume=True).run()
