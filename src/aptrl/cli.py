@@ -89,7 +89,7 @@ def cmd_resume(argv: list[str]) -> int:
     )
     p.add_argument("run", help="run folder written by aptrl train")
     p.add_argument("--interactions", type=int, help="new total interaction budget (default: the run's own)")
-    p.add_argument("--time-limit", type=float, help="new total wall-clock limit in s, 0 for none (default: the run's own)")
+    p.add_argument("--time-limit", type=float, help="new total wall-clock limit (s), 0: none (default: the run's own)")
     args = p.parse_args(argv)
     return _report(resume(args.run, args.interactions, args.time_limit))
 
