@@ -38,13 +38,17 @@ def test_partial_grid_resumes(tmp_path, monkeypatch):
     original = sinusoid.run_case
     monkeypatch.setattr(sinusoid, "run_case", lambda c, kw, d=None: (calls.append(c), original(c, kw, d))[1])
     grid_search(tmp_path, FAST, epsilon0=(0.001,), phi_deg=(0.0, 90.0), progress=False)
-    assert len(calls) == 2
+    assert len(calls) == 3 and calls[-1] == sinusoid.REFERENCE  # two cases and the unactuated ray
     rows = grid_search(tmp_path, FAST, epsilon0=(0.001, 0.003), phi_deg=(0.0, 90.0), progress=False)
-    assert len(calls) == 4 and len(rows) == 4  # only the two new cases ran
+    assert len(calls) == 5 and len(rows) == 4  # only the two new cases ran
     assert (tmp_path / "baseline.csv").read_text().count("\n") == 5
     best = json.loads((tmp_path / "best.json").read_text())
     assert best["cases"] == 4 and set(best) >= {"thrust", "efficiency"}
-    assert (tmp_path / "figures" / "total_thrust.png").exists() and (tmp_path / "figures" / "efficiency.png").exists()
+    for fig in ("total_thrust", "efficiency", "regions", "best_series"):
+        assert (tmp_path / "figures" / f"{fig}.png").exists(), fig
+    assert best["unactuated"]["epsilon0"] == 0.0
+    regions = json.loads((tmp_path / "regions.json").read_text())
+    assert sum(regions["counts"].values()) == 4 and len(regions["cases"]) == 4
     with pytest.raises(ValueError, match="other env_kwargs"):
         grid_search(tmp_path, {**FAST, "cycles": 0.04}, epsilon0=(0.001,), phi_deg=(0.0,), progress=False)
 
@@ -62,6 +66,20 @@ def test_retry_failed_reruns_only_the_diverged_cases(tmp_path, monkeypatch):
     assert calls == []  # a failed case is a result: not rerun by default
     rows = grid_search(tmp_path, FAST, epsilon0=(0.001,), phi_deg=(0.0, 90.0), progress=False, retry_failed=True)
     assert calls == [Case(0.001, 90.0)] and not any(r["failed"] for r in rows)
+
+
+def test_phase_regions_against_the_unactuated_ray():
+    ref = {"total_thrust": 100.0, "efficiency": 0.2}
+    rows = [
+        {"epsilon0": 1e-3, "phi_deg": 0.0, "total_thrust": 150.0, "efficiency": 0.1, "failed": ""},
+        {"epsilon0": 1e-3, "phi_deg": 45.0, "total_thrust": 50.0, "efficiency": 0.3, "failed": ""},
+        {"epsilon0": 2e-3, "phi_deg": 0.0, "total_thrust": 120.0, "efficiency": 0.25, "failed": ""},
+        {"epsilon0": 2e-3, "phi_deg": 45.0, "total_thrust": -5.0, "efficiency": -0.1, "failed": ""},
+        {"epsilon0": 3e-3, "phi_deg": 0.0, "total_thrust": 9.0, "efficiency": 0.9, "failed": "diverged"},
+    ]
+    got = [r["region"] for r in sinusoid.regions(rows, ref)]
+    assert got == ["thrust", "efficiency", "both", "neither", "failed"]
+    assert sinusoid.regions(rows, ref)[0]["thrust_gain"] == pytest.approx(0.5)
 
 
 def test_calibrate(tmp_path):

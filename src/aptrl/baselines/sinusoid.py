@@ -6,10 +6,15 @@ epsilon0 from 0.0002 to 0.007 in steps of 0.0004 (18 values) and phi from 0 to 3
 in steps of 45 (8 values): 144 episodes of the same environment the agent trains on, with
 the offset prescribed at every numerical step instead of chosen by a policy.
 
+One more episode with epsilon0 = 0 (the unactuated ray) is the reference of the phase
+regions of Bodaghi et al.: each case has more thrust only, higher efficiency only, both,
+or neither (``DIR/regions.json``, ``figures/regions.png``).
+
 The search is resumable: each finished case is a small JSON file in ``DIR/cases/``
 (written atomically), and a rerun skips it. ``DIR/baseline.csv`` collects all cases,
-``DIR/best.json`` the best case for each objective (total thrust, efficiency), and
-``DIR/figures/`` heatmaps over (epsilon0, phi) and the best cases' time series.
+``DIR/best.json`` the best case for each objective (total thrust, efficiency) and the
+unactuated reference, and ``DIR/figures/`` heatmaps over (epsilon0, phi) and the best
+cases' time series (``best_series.png``).
 """
 
 from __future__ import annotations
@@ -37,6 +42,10 @@ class Case:
     @property
     def name(self) -> str:
         return f"eps{self.epsilon0:.4f}_phi{int(round(self.phi_deg)):03d}"
+
+
+#: the unactuated ray, the reference of the phase regions
+REFERENCE = Case(0.0, 0.0)
 
 
 def run_case(case: Case, env_kwargs: dict[str, Any], trajectory_dir: str | None = None) -> dict[str, Any]:
@@ -136,11 +145,12 @@ def grid_search(
         path = out / "cases" / f"{c.name}.json"
         return not path.exists() or (retry_failed and bool(json.loads(path.read_text())["failed"]))
 
-    todo = [c for c in cases if needed(c)]
-    done = len(cases) - len(todo)
+    todo = [c for c in [*cases, REFERENCE] if needed(c)]
+    done = len(cases) + 1 - len(todo)
     if progress:
         retry = " (failed ones rerun)" if retry_failed else ""
-        print(f"baseline: {len(cases)} cases, {done} done{retry}, {len(todo)} to run on {workers} worker(s)")
+        print(f"baseline: {len(cases)} cases and the unactuated reference, {done} done{retry}, "
+              f"{len(todo)} to run on {workers} worker(s)")
     if todo:
         from aptrl.training.backends import single_threaded_children
 
@@ -165,8 +175,13 @@ def _consume(results: Any, total: int, progress: bool) -> None:
             bar.update()
 
 
-def summarize(out: Path, cases: list[Case]) -> list[dict[str, Any]]:
-    """``baseline.csv``, ``best.json`` and the heatmaps from the finished cases."""
+def summarize(out: Path, cases: list[Case], reference: Case | None = REFERENCE) -> list[dict[str, Any]]:
+    """``baseline.csv``, ``best.json``, ``regions.json`` and the figures from the finished cases.
+
+    ``reference`` (the unactuated ray, epsilon0 = 0) is kept out of the grid's rows; with it
+    each case is put in a phase region by comparing it with the unactuated ray
+    (:func:`regions`).
+    """
     rows = []
     for c in cases:
         path = out / "cases" / f"{c.name}.json"
@@ -176,11 +191,11 @@ def summarize(out: Path, cases: list[Case]) -> list[dict[str, Any]]:
         return rows
     cols = list(rows[0])
     with (out / "baseline.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
     ok = [r for r in rows if not r["failed"]]
-    best = {}
+    best: dict[str, Any] = {}
     if ok:
         best = {
             "thrust": max(ok, key=lambda r: r["total_thrust"]),
@@ -188,42 +203,153 @@ def summarize(out: Path, cases: list[Case]) -> list[dict[str, Any]]:
             "cases": len(rows),
             "failed": len(rows) - len(ok),
         }
+    ref_path = out / "cases" / f"{reference.name}.json" if reference is not None else None
+    ref = json.loads(ref_path.read_text()) if ref_path is not None and ref_path.exists() else None
+    if ref is not None and not ref["failed"]:
+        best["unactuated"] = ref
+        labelled = regions(rows, ref)
+        counts = {name: sum(1 for r in labelled if r["region"] == name) for name in REGIONS}
+        (out / "regions.json").write_text(
+            json.dumps({"reference": {k: ref[k] for k in ("total_thrust", "efficiency")}, "counts": counts,
+                        "cases": labelled}, indent=1)
+        )
+        region_map(labelled, out / "figures" / "regions.png")
     (out / "best.json").write_text(json.dumps(best, indent=2))
     heatmaps(rows, out / "figures")
+    best_series(out, best)
     return rows
 
 
-def heatmaps(rows: list[dict[str, Any]], fig_dir: Path) -> None:
+def best_series(out: Path, best: dict[str, Any]) -> None:
+    """Thrust coefficient and running efficiency per control step of the best cases and the
+    unactuated ray, from their trajectories."""
+    plt = _plt()
+    picks = [(k, best[k]) for k in ("thrust", "efficiency", "unactuated") if k in best]
+    if plt is None or not picks:  # pragma: no cover
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for key, r in picks:
+        path = out / "trajectories" / f"{Case(r['epsilon0'], r['phi_deg']).name}.npz"
+        if not path.exists():
+            continue
+        with np.load(path) as d:
+            label = f"{key}: eps0 {r['epsilon0']:.4f}, phi {r['phi_deg']:.0f}"
+            axes[0].plot(d["thrust"], label=label)
+            axes[1].plot(d["efficiency"], label=label)
+    axes[0].set_ylabel("C_T,i")
+    axes[1].set_ylabel("running efficiency eta_i")
+    for ax in axes:
+        ax.set_xlabel("control step i")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.suptitle("sinusoidal baseline: best cases and the unactuated ray")
+    fig.tight_layout()
+    fig.savefig(out / "figures" / "best_series.png", dpi=120)
+    plt.close(fig)
+
+
+#: phase regions relative to the unactuated ray (Bodaghi et al.): more thrust only, higher
+#: efficiency only, both, or neither
+REGIONS = ("thrust", "efficiency", "both", "neither", "failed")
+
+
+def regions(rows: list[dict[str, Any]], reference: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each case with its region: total thrust and/or efficiency above the unactuated ray's."""
+    out = []
+    for r in rows:
+        if r["failed"]:
+            region = "failed"
+        else:
+            more_thrust = r["total_thrust"] > reference["total_thrust"]
+            more_eff = r["efficiency"] > reference["efficiency"]
+            region = ("both" if more_eff else "thrust") if more_thrust else ("efficiency" if more_eff else "neither")
+        out.append({"epsilon0": r["epsilon0"], "phi_deg": r["phi_deg"], "region": region,
+                    "thrust_gain": r["total_thrust"] / reference["total_thrust"] - 1.0,
+                    "efficiency_gain": r["efficiency"] / reference["efficiency"] - 1.0})
+    return out
+
+
+def _plt() -> Any:
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:  # pragma: no cover
-        return
+        return None
+    return plt
+
+
+def _axes(rows: list[dict[str, Any]]) -> tuple[list[float], list[float], tuple[float, float, float, float]]:
     eps = sorted({r["epsilon0"] for r in rows})
     phis = sorted({r["phi_deg"] for r in rows})
+    de = (eps[1] - eps[0]) / 2 if len(eps) > 1 else 2e-4
+    dp = (phis[1] - phis[0]) / 2 if len(phis) > 1 else 22.5
+    return eps, phis, (eps[0] - de, eps[-1] + de, phis[0] - dp, phis[-1] + dp)
+
+
+def _mark_failed(ax: Any, rows: list[dict[str, Any]]) -> None:
+    failed = [(r["epsilon0"], r["phi_deg"]) for r in rows if r["failed"]]
+    if failed:
+        e, p = zip(*failed, strict=True)
+        ax.plot(e, p, "kx", ms=8, label="diverged")
+
+
+def region_map(labelled: list[dict[str, Any]], path: Path) -> None:
+    """Categorical map of :func:`regions` over (epsilon0, phi)."""
+    plt = _plt()
+    if plt is None:  # pragma: no cover
+        return
+    from matplotlib.colors import ListedColormap
+
+    eps, phis, extent = _axes(labelled)
+    grid = np.full((len(phis), len(eps)), np.nan)
+    for r in labelled:
+        grid[phis.index(r["phi_deg"]), eps.index(r["epsilon0"])] = REGIONS.index(r["region"])
+    colours = ["tab:orange", "tab:blue", "tab:green", "lightgrey", "white"]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.imshow(grid, origin="lower", aspect="auto", cmap=ListedColormap(colours), vmin=-0.5,
+              vmax=len(REGIONS) - 0.5, extent=extent, interpolation="nearest")
+    for name, colour in zip(REGIONS[:4], colours, strict=False):
+        ax.plot([], [], "s", color=colour, ms=10, label=f"{name} ({int(np.sum(grid == REGIONS.index(name)))})")
+    _mark_failed(ax, [{"epsilon0": r["epsilon0"], "phi_deg": r["phi_deg"], "failed": r["region"] == "failed"}
+                      for r in labelled])
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="better than unactuated")
+    ax.set_xlabel("epsilon0")
+    ax.set_ylabel("phi [deg]")
+    ax.set_title("sinusoidal baseline: phase regions")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def heatmaps(rows: list[dict[str, Any]], fig_dir: Path) -> None:
+    """Total thrust and efficiency over (epsilon0, phi); diverged cases crossed. Efficiency is
+    shown only where the total thrust is positive: a ray with net drag has no propulsive
+    efficiency (its ratio goes to minus infinity as the thrust falls through zero)."""
+    plt = _plt()
+    if plt is None:  # pragma: no cover
+        return
+    eps, phis, extent = _axes(rows)
     for key, label in (("total_thrust", "total thrust coefficient sum_i C_T,i"), ("efficiency", "efficiency eta")):
         grid = np.full((len(phis), len(eps)), np.nan)
         for r in rows:
-            if not r["failed"]:
+            if not r["failed"] and (key != "efficiency" or r["total_thrust"] > 0):
                 grid[phis.index(r["phi_deg"]), eps.index(r["epsilon0"])] = r[key]
         fig, ax = plt.subplots(figsize=(8, 4))
-        im = ax.imshow(
-            grid,
-            origin="lower",
-            aspect="auto",
-            cmap="viridis",
-            extent=(eps[0] - 2e-4, eps[-1] + 2e-4, phis[0] - 22.5, phis[-1] + 22.5),
-        )
+        ax.set_facecolor("lightgrey")
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", extent=extent, interpolation="nearest")
         fig.colorbar(im, ax=ax, label=label)
         ax.set_xlabel("epsilon0")
         ax.set_ylabel("phi [deg]")
         if np.isfinite(grid).any():
             j, i = np.unravel_index(np.nanargmax(grid), grid.shape)
             ax.plot(eps[i], phis[j], "r*", ms=14, label="best")
+        _mark_failed(ax, rows)
+        if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="upper right")
-        ax.set_title(f"sinusoidal baseline: {label}")
+        note = "; grey: net drag" if key == "efficiency" else ""
+        ax.set_title(f"sinusoidal baseline: {label}{note}")
         fig.tight_layout()
         fig.savefig(fig_dir / f"{key}.png", dpi=120)
         plt.close(fig)
