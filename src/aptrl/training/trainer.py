@@ -86,6 +86,8 @@ class _Terminate(Exception):
 class Trainer:
     """Builds every component of a run from a :class:`TrainConfig` and runs its strategy."""
 
+    t_start: float  # perf_counter of the run's start (a resumed run's earlier time subtracted); set by run()
+
     def __init__(self, cfg: TrainConfig, resume: bool = False) -> None:
         """Build the run; with ``resume``, continue the run in ``cfg.out`` from its checkpoint
         (agent, optimisers, replay buffer, counters; environments start fresh episodes)."""
