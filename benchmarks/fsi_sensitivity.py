@@ -1,0 +1,106 @@
+"""Sensitivity of the fin-ray episode's totals to domain size, grid and time step.
+
+    python benchmarks/fsi_sensitivity.py [--cycles 4] [--cases default,big_domain,...]
+
+The checks in ``tests/fsi/test_simulation.py`` (slow) compare first-cycle means, before the
+separated wake at Re 3690 has amplified small differences. This script runs the whole
+episode the RL env and the baseline use (four cycles from rest, the sinusoidal offset
+0.004 sin(2 pi f t), which is the middle of the paper's grid) and reports, per case, the
+mean thrust and fluid power of every cycle and of the episode, the episode efficiency
+(sum thrust * v / sum power), and their differences from the default setup:
+
+* ``big_domain``: 17 L x 12 L instead of 11 L x 8 L (walls and outlet; target < 2 % on
+  mean thrust);
+* ``coarse`` / ``fine``: 24 and 48 cells per L instead of 32 (with 30 / 60 ray elements);
+* ``half_dt``: dt = 0.25 ms instead of 0.5 ms.
+
+Writes ``benchmarks/results/fsi_sensitivity.{json,csv}``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+BASE = FinRayConfig()
+CASES = {
+    "default": BASE,
+    "big_domain": dataclasses.replace(BASE, upstream=5.0, downstream=12.0, half_height=6.0),
+    "coarse": dataclasses.replace(BASE, cells_per_length=24, n_elements=30),
+    "fine": dataclasses.replace(BASE, cells_per_length=48, n_elements=60),
+    "half_dt": dataclasses.replace(BASE, dt=2.5e-4),
+}
+
+
+def episode(config: FinRayConfig, cycles: int) -> dict:
+    sim = FinRaySimulation(config)
+    per_cycle = round(config.motion.period / config.dt)
+    omega = 2 * np.pi * config.motion.frequency
+    rows, substeps = [], 0
+    t0 = time.process_time()
+    for k in range(cycles * per_cycle):
+        r = sim.step(0.004 * np.sin(omega * (k + 1) * config.dt))
+        rows.append((r.thrust, r.power))
+        substeps += r.substeps - 1
+    data = np.array(rows).reshape(cycles, per_cycle, 2)
+    thrust, power = data[..., 0].mean(axis=1), data[..., 1].mean(axis=1)
+    return {
+        "grid": list(sim.grid.shape),
+        "cycle_thrust": thrust.tolist(),
+        "cycle_power": power.tolist(),
+        "mean_thrust": float(thrust.mean()),
+        "mean_power": float(power.mean()),
+        "efficiency": float(thrust.mean() * config.inflow_speed / power.mean()),
+        "extra_substeps": substeps,
+        "cpu_s": time.process_time() - t0,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cycles", type=int, default=4)
+    p.add_argument("--cases", default=",".join(CASES))
+    args = p.parse_args()
+    results = {}
+    for name in args.cases.split(","):
+        results[name] = episode(CASES[name], args.cycles)
+        print(name, json.dumps({k: v for k, v in results[name].items() if not k.startswith("cycle")}), flush=True)
+    ref = results.get("default")
+    rows = []
+    for name, r in results.items():
+        row = {"case": name, "grid": "x".join(map(str, r["grid"])), "mean_thrust": r["mean_thrust"],
+               "mean_power": r["mean_power"], "efficiency": r["efficiency"], "cpu_s": r["cpu_s"]}
+        if ref is not None:
+            row["thrust_change"] = r["mean_thrust"] / ref["mean_thrust"] - 1.0
+            row["power_change"] = r["mean_power"] / ref["mean_power"] - 1.0
+            row["cycle_thrust_change"] = [a / b - 1.0 for a, b in zip(r["cycle_thrust"], ref["cycle_thrust"], strict=True)]
+        rows.append(row)
+    RESULTS.mkdir(exist_ok=True)
+    meta = {"machine": platform.machine(), "cpus": os.cpu_count(), "cycles": args.cycles,
+            "command": f"python benchmarks/fsi_sensitivity.py --cycles {args.cycles} --cases {args.cases}"}
+    (RESULTS / "fsi_sensitivity.json").write_text(json.dumps({"meta": meta, "cases": results, "rows": rows}, indent=1))
+    with (RESULTS / "fsi_sensitivity.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k != "cycle_thrust_change"], extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    for row in rows:
+        print(row)
+
+
+if __name__ == "__main__":
+    main()
