@@ -88,7 +88,8 @@ def main() -> None:
         if ref is not None:
             row["thrust_change"] = r["mean_thrust"] / ref["mean_thrust"] - 1.0
             row["power_change"] = r["mean_power"] / ref["mean_power"] - 1.0
-            row["cycle_thrust_change"] = [a / b - 1.0 for a, b in zip(r["cycle_thrust"], ref["cycle_thrust"], strict=True)]
+            pairs = zip(r["cycle_thrust"], ref["cycle_thrust"], strict=True)
+            row["cycle_thrust_change"] = [a / b - 1.0 for a, b in pairs]
         rows.append(row)
     RESULTS.mkdir(exist_ok=True)
     meta = {"machine": platform.machine(), "cpus": os.cpu_count(), "cycles": args.cycles,
