@@ -1,6 +1,7 @@
 """Sensitivity of the fin-ray episode's totals to domain size, grid and time step.
 
     python benchmarks/fsi_sensitivity.py [--cycles 4] [--cases default,big_domain,...]
+    python benchmarks/fsi_sensitivity.py --cycles 20 --cases default,big_domain
 
 The checks in ``tests/fsi/test_simulation.py`` (slow) compare first-cycle means, before the
 separated wake at Re 3690 has amplified small differences. This script runs the whole
@@ -14,7 +15,12 @@ mean thrust and fluid power of every cycle and of the episode, the episode effic
 * ``coarse`` / ``fine``: 24 and 48 cells per L instead of 32 (with 30 / 60 ray elements);
 * ``half_dt``: dt = 0.25 ms instead of 0.5 ms.
 
-Writes ``benchmarks/results/fsi_sensitivity.{json,csv}``.
+From the second cycle on the wake's state decides much of a cycle's thrust (net thrust is
+a few % of the force scale P / v, and the separated wake amplifies small differences), so
+four-cycle totals of two setups differ by more than their setups do; with ``--cycles 20``
+the mean over cycles 2..N and its standard error (``steady_*``) compare the setups'
+statistics instead. Writes ``benchmarks/results/fsi_sensitivity.{json,csv}`` (4 cycles) or
+``fsi_sensitivity_<N>cycles.{json,csv}``.
 """
 
 from __future__ import annotations
@@ -59,8 +65,14 @@ def episode(config: FinRayConfig, cycles: int) -> dict:
         substeps += r.substeps - 1
     data = np.array(rows).reshape(cycles, per_cycle, 2)
     thrust, power = data[..., 0].mean(axis=1), data[..., 1].mean(axis=1)
+    later_thrust, later_power = thrust[1:], power[1:]
+    n = max(later_thrust.size, 1)
     return {
         "grid": list(sim.grid.shape),
+        "steady_thrust": float(later_thrust.mean()) if later_thrust.size else float("nan"),
+        "steady_thrust_se": float(later_thrust.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
+        "steady_power": float(later_power.mean()) if later_power.size else float("nan"),
+        "steady_power_se": float(later_power.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
         "cycle_thrust": thrust.tolist(),
         "cycle_power": power.tolist(),
         "mean_thrust": float(thrust.mean()),
@@ -84,7 +96,8 @@ def main() -> None:
     rows = []
     for name, r in results.items():
         row = {"case": name, "grid": "x".join(map(str, r["grid"])), "mean_thrust": r["mean_thrust"],
-               "mean_power": r["mean_power"], "efficiency": r["efficiency"], "cpu_s": r["cpu_s"]}
+               "mean_power": r["mean_power"], "efficiency": r["efficiency"], "cpu_s": r["cpu_s"],
+               **{k: r[k] for k in ("steady_thrust", "steady_thrust_se", "steady_power", "steady_power_se")}}
         if ref is not None:
             row["thrust_change"] = r["mean_thrust"] / ref["mean_thrust"] - 1.0
             row["power_change"] = r["mean_power"] / ref["mean_power"] - 1.0
@@ -94,8 +107,9 @@ def main() -> None:
     RESULTS.mkdir(exist_ok=True)
     meta = {"machine": platform.machine(), "cpus": os.cpu_count(), "cycles": args.cycles,
             "command": f"python benchmarks/fsi_sensitivity.py --cycles {args.cycles} --cases {args.cases}"}
-    (RESULTS / "fsi_sensitivity.json").write_text(json.dumps({"meta": meta, "cases": results, "rows": rows}, indent=1))
-    with (RESULTS / "fsi_sensitivity.csv").open("w", newline="") as f:
+    stem = "fsi_sensitivity" if args.cycles == 4 else f"fsi_sensitivity_{args.cycles}cycles"
+    (RESULTS / f"{stem}.json").write_text(json.dumps({"meta": meta, "cases": results, "rows": rows}, indent=1))
+    with (RESULTS / f"{stem}.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k != "cycle_thrust_change"], extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
