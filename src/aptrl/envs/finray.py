@@ -180,9 +180,12 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # ------------------------------------------------------------------ episode
     def _periodic_state(self) -> Any:
-        """The flow after ``periodic_cycles`` unactuated cycles, cached on disk by config."""
+        """The flow after ``periodic_cycles`` unactuated cycles, cached on disk by config and
+        solver revision."""
         if self._initial_state is None:
-            key = hashlib.sha256(repr((asdict(self.config), self.periodic_cycles)).encode()).hexdigest()[:16]
+            from aptrl.solvers.fsi import REVISION
+
+            key = hashlib.sha256(repr((asdict(self.config), self.periodic_cycles, REVISION)).encode()).hexdigest()[:16]
             cache = Path(os.environ.get("APTRL_CACHE_DIR", Path.home() / ".cache" / "aptrl"))
             path = cache / f"finray_periodic_{key}.pkl"
             if path.exists():

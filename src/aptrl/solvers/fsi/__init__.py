@@ -3,7 +3,7 @@
 One concept per module:
 
 - :mod:`.grid` - staggered MAC grid (uniform, or tensor-stretched for the pressure solver)
-- :mod:`.poisson` - exact fast pressure-Poisson solver (DCT/DST or dense diagonalisation)
+- :mod:`.poisson` - exact fast pressure-Poisson solver (DCT/DST, dense diagonalisation, line solves)
 - :mod:`.fluid` - projection-method incompressible Navier-Stokes (AB2, limited upwind-biased)
 - :mod:`.ib` - diffuse-interface immersed boundary, strongly coupled Lagrangian force
 - :mod:`.kinematics` - prescribed pitch/plunge of the ray root (paper eq. 1)
@@ -16,4 +16,8 @@ One concept per module:
 from .errors import SimulationDiverged
 from .simulation import FinRayConfig, FinRaySimulation, FlowFields, StepResult
 
-__all__ = ["FinRayConfig", "FinRaySimulation", "FlowFields", "SimulationDiverged", "StepResult"]
+#: Revision of the numerics: bumped whenever a change alters results beyond round-off, so
+#: that states cached from an earlier solver (e.g. FinRay-v0's periodic start) are rebuilt.
+REVISION = 2  # 2: sub-steps at high CFL
+
+__all__ = ["REVISION", "FinRayConfig", "FinRaySimulation", "FlowFields", "SimulationDiverged", "StepResult"]
