@@ -5,11 +5,15 @@ simulated step cost that puts it in the paper's regime (env step much slower tha
 
     python benchmarks/strategies.py [--interactions 20000] [--cost 0.2] [--sigma 0.5]
                                     [--configs st,spt4,spt8,apt4,apt8] [--regimes plain,cost]
-                                    [--apt-interactions N] [--runs runs/strategies] [--reuse]
+                                    [--apt-interactions N] [--apt-time-limit S|st]
+                                    [--runs runs/strategies] [--reuse]
 
 ``--apt-interactions`` gives the APT runs their own budget (e.g. one that fills the wall
-time SPT needs: on a CPU learner APT makes fewer updates per interaction); ``--reuse``
-loads run folders that already finished instead of training them again.
+time SPT needs: on a CPU learner APT makes fewer updates per interaction);
+``--apt-time-limit`` instead gives them a wall-clock budget (``st``: the wall time of this
+regime's ST run, which must be among --configs and come first) and no interaction limit,
+the equal-wall-time comparison; ``--reuse`` loads run folders that already finished
+instead of training them again.
 
 Run folders go to --runs (they hold checkpoints); the comparison figures and a CSV of
 the final and best test returns go to results/strategies_{plain,cost}.{png,csv,json}.
@@ -49,6 +53,7 @@ def main() -> None:
     p.add_argument("--runs", default="runs/strategies")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--apt-interactions", type=int, default=0, help="APT budget (default: --interactions)")
+    p.add_argument("--apt-time-limit", default="", help="APT wall-clock budget in s, or 'st' (ST's wall time)")
     p.add_argument("--reuse", action="store_true", help="load finished run folders instead of rerunning")
     args = p.parse_args()
     every = args.eval_every or max(args.interactions // 10, 1)
@@ -58,6 +63,16 @@ def main() -> None:
         for key in args.configs.split(","):
             strategy, workers = CONFIGS[key]
             budget = args.apt_interactions if strategy == "apt" and args.apt_interactions else args.interactions
+            time_limit = 0.0
+            if strategy == "apt" and args.apt_time_limit:
+                if args.apt_time_limit == "st":
+                    st = [r for r in rows if r["config"].startswith("ST")]
+                    if not st:
+                        raise SystemExit("--apt-time-limit st needs the st config first in --configs")
+                    time_limit = st[0]["wall_time"]
+                else:
+                    time_limit = float(args.apt_time_limit)
+                budget = 10**9  # the clock decides
             cfg = {
                 "env": "ks",
                 "strategy": strategy,
@@ -66,20 +81,21 @@ def main() -> None:
                 "seed": args.seed,
                 "step_cost": cost,
                 "step_cost_sigma": args.sigma if cost else 0.0,
+                "time_limit": time_limit,
                 "eval": {"every": every, "episodes": 4, "save_episodes": False},
             }
-            suffix = "" if budget == args.interactions else f"-{budget}"
+            suffix = f"-{time_limit:.0f}s" if time_limit else ("" if budget == args.interactions else f"-{budget}")
             folder = Path(args.runs) / f"{regime}-{key}{suffix}"
             r = load_finished(folder) if args.reuse else None
             r = r or run(cfg, folder)
             loaded.append(r)
-            labels.append(r.label + (f" ({budget} int.)" if suffix else ""))
+            labels.append(r.label + (f" ({time_limit:.0f} s)" if time_limit else f" ({budget} int.)" if suffix else ""))
             ev = r.evals
             rows.append(
                 {
                     "regime": regime,
                     "config": r.label,
-                    "interactions": budget,
+                    "interactions": int(r.status.get("interactions", budget)),
                     "final_test_return": float(ev["test_return"][-1]),
                     "best_test_return": float(np.nanmax(ev["test_return"])),
                     "wall_time": float(r.status.get("wall_time", np.nan)),
