@@ -98,3 +98,14 @@ def test_agent_overrides_are_validated():
     assert cfg.hidden == (64, 64) and cfg.lr_actor == 1e-3
     with pytest.raises((ConfigError, ValueError), match="lr_actor"):
         from_dict(config_class("sac"), {"lr_actor": -1.0}, prefix="agent.")
+
+
+def test_mapping_fields_take_a_json_file(tmp_path):
+    """``--reward-constants calibration.json``: the file `aptrl calibrate` writes."""
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({"c1": 3.0, "c2": 1.0, "c3": 240.0, "c4": 1.0}))
+    cfg = from_dict(TrainConfig, {"reward": "gslf", "reward_constants": str(path)})
+    assert cfg.reward_constants == {"c1": 3.0, "c2": 1.0, "c3": 240.0, "c4": 1.0}
+    assert from_dict(TrainConfig, {"reward_constants": '{"c1": 2}'}).reward_constants == {"c1": 2}
+    with pytest.raises(ConfigError, match="no such JSON file"):
+        from_dict(TrainConfig, {"reward_constants": str(tmp_path / "missing.json")})

@@ -153,7 +153,7 @@ def cmd_calibrate(argv: list[str]) -> int:
     args = p.parse_args(argv)
     constants = calibrate(args.baseline)
     print(json.dumps(constants))
-    print(f"use: aptrl train finray --reward gslf --reward-constants '{json.dumps(constants)}'")
+    print(f"use: aptrl train finray --reward gslf --reward-constants {args.baseline.rstrip('/')}/calibration.json")
     return 0
 
 

@@ -137,11 +137,16 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
             raise ConfigError(f"{name}: expected {len(args)} values, got {len(value)}")
         return tuple(_coerce(v, a, f"{name}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
     if origin is dict or tp is dict:
+        if isinstance(value, str) and not value.lstrip().startswith("{") and value.endswith(".json"):
+            path = Path(value)  # the path of a JSON file holding the object (e.g. calibration.json)
+            if not path.is_file():
+                raise ConfigError(f"{name}: no such JSON file {value!r}")
+            value = path.read_text()
         if isinstance(value, str):
             try:
                 value = json.loads(value)
             except json.JSONDecodeError as exc:
-                raise ConfigError(f"{name}: expected a JSON object, got {value!r} ({exc})") from exc
+                raise ConfigError(f"{name}: expected a JSON object or a .json file, got {value!r} ({exc})") from exc
         if not isinstance(value, dict):
             raise ConfigError(f"{name}: expected a mapping, got {value!r}")
         return dict(value)

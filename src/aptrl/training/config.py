@@ -121,7 +121,8 @@ class TrainConfig:
     (thrust, lf, gs, efficiency_increment, naive_ratio), a GSLF schedule ``gs:0,lf:40000`` (stage starts in
     interactions; the buffer is relabelled at each switch), or ``gslf`` (gs for the first half, lf after)."""
     reward_constants: dict[str, float] = field(default_factory=dict)
-    """Constants c1..c4 of r_GS (calibrate them with ``aptrl calibrate``; defaults are the paper's)."""
+    """Constants c1..c4 of r_GS as a JSON object or the path of ``calibration.json`` written by
+    ``aptrl calibrate`` (missing ones: the paper's values)."""
     interactions: int = 20000
     """Total environment steps (all workers together) to train for."""
     time_limit: float = 0.0
