@@ -104,6 +104,8 @@ def main() -> None:
             )
             print(rows[-1], flush=True)
         title = f"KS, {args.interactions} interactions" + (f", step cost {cost} s (sigma {args.sigma})" if cost else "")
+        if args.apt_time_limit:
+            title += "; APT runs: " + ("ST's wall time" if args.apt_time_limit == "st" else f"{args.apt_time_limit} s")
         compare_learning_curves(loaded, RESULTS / f"strategies_{regime}.png", title=title, labels=labels)
         write(f"strategies_{regime}", rows, {"machine": machine(), "setup": vars(args), "rows": rows})
 

@@ -31,6 +31,7 @@ def compare_learning_curves(
     (linear), and vs wall time (log), one line per run (labelled ``APT-4`` etc. by default)."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    spans = []
     for k, run in enumerate(runs):
         label = labels[k] if labels else run.label
         ev = run.evals
@@ -38,10 +39,14 @@ def compare_learning_curves(
             continue
         order = np.argsort(ev["interactions"], kind="stable")
         x, t, y = ev["interactions"][order], ev["wall_time"][order], ev["test_return"][order]
-        axes[0].plot(x, y, marker=".", label=label)
+        axes[0].plot(np.maximum(x, 1), y, marker=".", label=label)
         axes[1].plot(t, y, marker=".", label=label)
         axes[2].plot(np.maximum(t, 1e-3), y, marker=".", label=label)
-    axes[0].set_xlabel("interactions")
+        spans.append(float(x.max()))
+    log_x = len(spans) > 1 and max(spans) > 20 * max(min(spans), 1.0)
+    if log_x:  # budgets far apart (e.g. an equal-wall-time APT run): a linear axis hides the short runs
+        axes[0].set_xscale("log")
+    axes[0].set_xlabel("interactions (log)" if log_x else "interactions")
     axes[1].set_xlabel("wall time [s]")
     axes[2].set_xlabel("wall time [s] (log)")
     axes[2].set_xscale("log")
