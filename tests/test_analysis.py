@@ -59,3 +59,24 @@ def test_report_rejects_non_run_folder(tmp_path):
     from aptrl.cli import main
 
     assert main(["report", str(tmp_path)]) == 2
+
+
+def test_stage_switches_are_marked():
+    """A GSLF run's learning curve marks where test_return changes reward."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from aptrl.analysis.figures import _mark_stages
+    from aptrl.analysis.runs import Run
+
+    run = Run(Path("."), {"config": {"reward": "gslf", "interactions": 1000}},
+              metrics={"interactions": np.array([0.0, 1000.0]), "wall_time": np.array([0.0, 10.0])})
+    fig, axes = plt.subplots(1, 3)
+    _mark_stages(axes, run, "C0")
+    assert [line.get_xdata()[0] for line in axes[0].lines] == [500]
+    assert [line.get_xdata()[0] for line in axes[1].lines] == [5.0]
+    plt.close(fig)

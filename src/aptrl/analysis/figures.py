@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,10 +40,11 @@ def compare_learning_curves(
             continue
         order = np.argsort(ev["interactions"], kind="stable")
         x, t, y = ev["interactions"][order], ev["wall_time"][order], ev["test_return"][order]
-        axes[0].plot(np.maximum(x, 1), y, marker=".", label=label)
+        lines = axes[0].plot(np.maximum(x, 1), y, marker=".", label=label)
         axes[1].plot(t, y, marker=".", label=label)
         axes[2].plot(np.maximum(t, 1e-3), y, marker=".", label=label)
         spans.append(float(x.max()))
+        _mark_stages(axes, run, lines[0].get_color())
     log_x = len(spans) > 1 and max(spans) > 20 * max(min(spans), 1.0)
     if log_x:  # budgets far apart (e.g. an equal-wall-time APT run): a linear axis hides the short runs
         axes[0].set_xscale("log")
@@ -64,6 +66,28 @@ def compare_learning_curves(
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def _mark_stages(axes: Any, run: Run, colour: str) -> None:
+    """Dashed lines where a reward schedule switches stage (``test_return`` changes reward there)."""
+    cfg = run.config
+    if not cfg.get("reward"):
+        return
+    from aptrl.envs.rewards import RewardSchedule
+
+    try:
+        stages = RewardSchedule.parse(str(cfg["reward"]), int(cfg.get("interactions", 0))).stages
+    except ValueError:
+        return
+    m = run.metrics
+    for name, start in stages[1:]:
+        axes[0].axvline(max(start, 1), color=colour, ls="--", lw=0.8)
+        axes[0].annotate(f" -> {name}", (max(start, 1), 0.98), xycoords=("data", "axes fraction"), va="top",
+                         fontsize=9, color=colour)
+        if m and "interactions" in m and len(m["interactions"]) > 1 and start <= m["interactions"].max():
+            t = float(np.interp(start, m["interactions"], m["wall_time"]))
+            for ax in axes[1:]:
+                ax.axvline(max(t, 1e-3), color=colour, ls="--", lw=0.8)
 
 
 def telemetry(run: Run, out: Path) -> Path:
