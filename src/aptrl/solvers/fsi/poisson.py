@@ -94,6 +94,12 @@ def operator_1d(faces: np.ndarray, sides: tuple[Side, Side]) -> sp.csr_matrix:
     return sp.diags(1.0 / width) @ K.tocsr()
 
 
+def _has_transform(faces: np.ndarray, sides: tuple[Side, Side]) -> bool:
+    """Uniform spacing and non-periodic sides: the 1-D operator is diagonalised by a DCT/DST."""
+    width = np.diff(faces)
+    return bool(np.allclose(width, width[0], rtol=1e-10)) and tuple(sides) in _TRANSFORMS
+
+
 @dataclass(frozen=True)
 class _Diagonalisation1D:
     """``A = B diag(eigenvalues) F`` for one direction, applied along one axis."""
@@ -107,8 +113,7 @@ class _Diagonalisation1D:
     def build(cls, faces: np.ndarray, sides: tuple[Side, Side], method: str) -> _Diagonalisation1D:
         width = np.diff(faces)
         n = width.size
-        uniform = np.allclose(width, width[0], rtol=1e-10)
-        if method == "auto" and uniform and tuple(sides) in _TRANSFORMS:
+        if method == "auto" and _has_transform(faces, sides):
             fwd, bwd, kind, k0 = _TRANSFORMS[tuple(sides)]
             k = np.arange(n)
             lam = -4.0 / width[0] ** 2 * np.sin(np.pi * (k + k0) / (2 * n)) ** 2
@@ -256,8 +261,7 @@ class PoissonSolver:
         self.grid = grid
         self.x_sides, self.y_sides = tuple(x_sides), tuple(y_sides)
         faces, sides = (grid.xf, grid.yf), (self.x_sides, self.y_sides)
-        fast = [method == "auto" and np.allclose(np.diff(f), np.diff(f)[0], rtol=1e-10) and s in _TRANSFORMS
-                for f, s in zip(faces, sides)]
+        fast = [method == "auto" and _has_transform(f, s) for f, s in zip(faces, sides, strict=True)]
         # line direction: a non-periodic one without a fast transform (the larger one if both
         # qualify, so the dense products run along the smaller); None: diagonalise both
         candidates = [d for d in (0, 1) if "periodic" not in sides[d] and not fast[d]]
@@ -266,8 +270,9 @@ class PoissonSolver:
         else:
             self.line_axis = max(candidates, key=lambda d: (grid.shape[d], -d))
         if self.line_axis is None:
-            self._x = _Diagonalisation1D.build(grid.xf, self.x_sides, method if method != "lines" else "dense")
-            self._y = _Diagonalisation1D.build(grid.yf, self.y_sides, method if method != "lines" else "dense")
+            per_direction = "auto" if method == "auto" else "dense"
+            self._x = _Diagonalisation1D.build(grid.xf, self.x_sides, per_direction)
+            self._y = _Diagonalisation1D.build(grid.yf, self.y_sides, per_direction)
             lam = self._x.eigenvalues[:, None] + self._y.eigenvalues[None, :]
             scale = np.abs(lam).max()
             singular = np.abs(lam) < 1e-10 * scale
