@@ -294,10 +294,10 @@ def _axes(rows: list[dict[str, Any]]) -> tuple[list[float], list[float], tuple[f
     return eps, phis, (eps[0] - de, eps[-1] + de, phis[0] - dp, phis[-1] + dp)
 
 
-def _mark_failed(ax: Any, rows: list[dict[str, Any]]) -> None:
-    failed = [(r["epsilon0"], r["phi_deg"]) for r in rows if r["failed"]]
-    if failed:
-        e, p = zip(*failed, strict=True)
+def _mark_failed(ax: Any, points: list[tuple[float, float]]) -> None:
+    """Cross the (epsilon0, phi) of diverged cases."""
+    if points:
+        e, p = zip(*points, strict=True)
         ax.plot(e, p, "kx", ms=8, label="diverged")
 
 
@@ -318,8 +318,7 @@ def region_map(labelled: list[dict[str, Any]], path: Path) -> None:
               vmax=len(REGIONS) - 0.5, extent=extent, interpolation="nearest")
     for name, colour in zip(REGIONS[:4], colours, strict=False):
         ax.plot([], [], "s", color=colour, ms=10, label=f"{name} ({int(np.sum(grid == REGIONS.index(name)))})")
-    _mark_failed(ax, [{"epsilon0": r["epsilon0"], "phi_deg": r["phi_deg"], "failed": r["region"] == "failed"}
-                      for r in labelled])
+    _mark_failed(ax, [(r["epsilon0"], r["phi_deg"]) for r in labelled if r["region"] == "failed"])
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="better than unactuated")
     ax.set_xlabel("epsilon0")
     ax.set_ylabel("phi [deg]")
@@ -351,7 +350,7 @@ def heatmaps(rows: list[dict[str, Any]], fig_dir: Path) -> None:
         if np.isfinite(grid).any():
             j, i = np.unravel_index(np.nanargmax(grid), grid.shape)
             ax.plot(eps[i], phis[j], "r*", ms=14, label="best")
-        _mark_failed(ax, rows)
+        _mark_failed(ax, [(r["epsilon0"], r["phi_deg"]) for r in rows if r["failed"]])
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="upper right")
         note = "; grey: net drag" if key == "efficiency" else ""
