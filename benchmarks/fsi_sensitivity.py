@@ -1,7 +1,7 @@
 """Sensitivity of the fin-ray episode's totals to domain size, grid and time step.
 
     python benchmarks/fsi_sensitivity.py [--cycles 4] [--cases default,big_domain,...]
-    python benchmarks/fsi_sensitivity.py --cycles 20 --cases default,big_domain
+    python benchmarks/fsi_sensitivity.py --cycles 100 --cases default,big_domain --transient 5 --block 5 --jobs 2
 
 The checks in ``tests/fsi/test_simulation.py`` (slow) compare first-cycle means, before the
 separated wake at Re 3690 has amplified small differences. This script runs the whole
@@ -10,15 +10,17 @@ episode the RL env and the baseline use (four cycles from rest, the sinusoidal o
 mean thrust and fluid power of every cycle and of the episode, the episode efficiency
 (sum thrust * v / sum power), and their differences from the default setup:
 
-* ``big_domain``: 17 L x 12 L instead of 11 L x 8 L (walls and outlet; target < 2 % on
-  mean thrust);
+* ``big_domain``: the domain doubled, 56 L x 48 L instead of 28 L x 24 L (walls and outlet;
+  target < 2 % on mean thrust); ``small_domain``: the former default, 11 L x 8 L with 5 %
+  stretching; ``stretch_1.05``: the default domain with 5 % instead of 10 % cell growth;
 * ``coarse`` / ``fine``: 24 and 48 cells per L instead of 32 (with 30 / 60 ray elements);
 * ``half_dt``: dt = 0.25 ms instead of 0.5 ms.
 
 From the second cycle on the wake's state decides much of a cycle's thrust (net thrust is
 a few % of the force scale P / v, and the separated wake amplifies small differences), so
-four-cycle totals of two setups differ by more than their setups do; with ``--cycles 20``
-the mean over cycles 2..N and its standard error (``steady_*``) compare the setups'
+four-cycle totals of two setups differ by more than their setups do; with ``--cycles N``
+the mean over cycles ``--transient``+1..N and its standard error from means over blocks of
+``--block`` cycles (cycle means are correlated; ``steady_*``) compare the setups'
 statistics instead. Writes ``benchmarks/results/fsi_sensitivity.{json,csv}`` (4 cycles) or
 ``fsi_sensitivity_<N>cycles.{json,csv}``.
 """
@@ -34,6 +36,7 @@ import argparse  # noqa: E402
 import csv  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
+import multiprocessing  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -46,14 +49,28 @@ RESULTS = Path(__file__).parent / "results"
 BASE = FinRayConfig()
 CASES = {
     "default": BASE,
-    "big_domain": dataclasses.replace(BASE, upstream=5.0, downstream=12.0, half_height=6.0),
+    "big_domain": dataclasses.replace(BASE, upstream=16.0, downstream=40.0, half_height=24.0),
+    "small_domain": dataclasses.replace(BASE, upstream=3.0, downstream=8.0, half_height=4.0,
+                                        stretch_ratio=1.05),
+    "stretch_1.05": dataclasses.replace(BASE, stretch_ratio=1.05),
     "coarse": dataclasses.replace(BASE, cells_per_length=24, n_elements=30),
     "fine": dataclasses.replace(BASE, cells_per_length=48, n_elements=60),
     "half_dt": dataclasses.replace(BASE, dt=2.5e-4),
 }
 
 
-def episode(config: FinRayConfig, cycles: int) -> dict:
+def steady(values: np.ndarray, transient: int, block: int) -> tuple[float, float]:
+    """Mean of the cycle means after ``transient`` cycles, and its standard error from the
+    means of consecutive blocks of ``block`` cycles (NaN when fewer than two blocks)."""
+    later = values[transient:]
+    if later.size == 0:
+        return float("nan"), float("nan")
+    blocks = later[: later.size // block * block].reshape(-1, block).mean(axis=1)
+    se = float(blocks.std(ddof=1) / np.sqrt(blocks.size)) if blocks.size > 1 else float("nan")
+    return float(later.mean()), se
+
+
+def episode(config: FinRayConfig, cycles: int, transient: int = 1, block: int = 1) -> dict:
     sim = FinRaySimulation(config)
     per_cycle = round(config.motion.period / config.dt)
     omega = 2 * np.pi * config.motion.frequency
@@ -65,14 +82,13 @@ def episode(config: FinRayConfig, cycles: int) -> dict:
         substeps += r.substeps - 1
     data = np.array(rows).reshape(cycles, per_cycle, 2)
     thrust, power = data[..., 0].mean(axis=1), data[..., 1].mean(axis=1)
-    later_thrust, later_power = thrust[1:], power[1:]
-    n = max(later_thrust.size, 1)
+    (steady_thrust, thrust_se), (steady_power, power_se) = (steady(a, transient, block) for a in (thrust, power))
     return {
         "grid": list(sim.grid.shape),
-        "steady_thrust": float(later_thrust.mean()) if later_thrust.size else float("nan"),
-        "steady_thrust_se": float(later_thrust.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
-        "steady_power": float(later_power.mean()) if later_power.size else float("nan"),
-        "steady_power_se": float(later_power.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
+        "steady_thrust": steady_thrust,
+        "steady_thrust_se": thrust_se,
+        "steady_power": steady_power,
+        "steady_power_se": power_se,
         "cycle_thrust": thrust.tolist(),
         "cycle_power": power.tolist(),
         "mean_thrust": float(thrust.mean()),
@@ -87,11 +103,23 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cycles", type=int, default=4)
     p.add_argument("--cases", default=",".join(CASES))
+    p.add_argument("--transient", type=int, default=1, help="cycles left out of the steady statistics")
+    p.add_argument("--block", type=int, default=1, help="cycles per block of the standard error")
+    p.add_argument("--jobs", type=int, default=1, help="cases run at once, one process (core) each")
     args = p.parse_args()
-    results = {}
-    for name in args.cases.split(","):
-        results[name] = episode(CASES[name], args.cycles)
-        print(name, json.dumps({k: v for k, v in results[name].items() if not k.startswith("cycle")}), flush=True)
+    names = args.cases.split(",")
+    for name in names:
+        if name not in CASES:
+            p.error(f"unknown case {name!r}; choose from {', '.join(CASES)}")
+    jobs = [(CASES[name], args.cycles, args.transient, args.block) for name in names]
+    if args.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+            outcomes = pool.starmap(episode, jobs)
+    else:
+        outcomes = [episode(*job) for job in jobs]
+    results = dict(zip(names, outcomes, strict=True))
+    for name, r in results.items():
+        print(name, json.dumps({k: v for k, v in r.items() if not k.startswith("cycle")}), flush=True)
     ref = results.get("default")
     rows = []
     for name, r in results.items():
@@ -106,7 +134,9 @@ def main() -> None:
         rows.append(row)
     RESULTS.mkdir(exist_ok=True)
     meta = {"machine": platform.machine(), "cpus": os.cpu_count(), "cycles": args.cycles,
-            "command": f"python benchmarks/fsi_sensitivity.py --cycles {args.cycles} --cases {args.cases}"}
+            "transient": args.transient, "block": args.block,
+            "command": f"python benchmarks/fsi_sensitivity.py --cycles {args.cycles} --cases {args.cases} "
+                       f"--transient {args.transient} --block {args.block} --jobs {args.jobs}"}
     stem = "fsi_sensitivity" if args.cycles == 4 else f"fsi_sensitivity_{args.cycles}cycles"
     (RESULTS / f"{stem}.json").write_text(json.dumps({"meta": meta, "cases": results, "rows": rows}, indent=1))
     with (RESULTS / f"{stem}.csv").open("w", newline="") as f:

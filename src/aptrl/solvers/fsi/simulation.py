@@ -25,8 +25,14 @@ steps) [paper + derived]. Grid [our choice, like the paper's 112 x 97 stretched
 grid]: uniform cells of L/32 = 0.031 L (finer than the paper's finest 0.038 L) in a
 core box from 1 L upstream to 2.5 L downstream of the root and +-1.5 L across, which
 holds every shape the ray can take and the near wake; outside it the cells grow by
-at most 5 % per cell to a domain from 3 L upstream to 8 L downstream and +-4 L across
-(187 x 162 cells; see the domain-size check in tests/fsi/test_simulation.py).
+at most 10 % per cell to a domain from 8 L upstream to 20 L downstream and +-12 L
+across (187 x 170 cells). Why so large: net thrust is a few % of the force scale
+P / v, so a blockage of 0.1 % in the forces is several % of thrust; geometric growth
+makes the far field nearly free (doubling the domain adds ~7 cells per side).
+Measured (first-cycle means, ``python benchmarks/fsi_sensitivity.py``): against the
+domain doubled again (16 L, 40 L, +-24 L) thrust changes by < 0.1 % and power by
+0.2 %; the former 11 L x 8 L domain was 2.8 % off; a 5 % instead of 10 % growth
+rate changes neither to 4 digits.
 
 Accuracy (tests/fsi/test_simulation.py, slow): mean power into the fluid equals the
 actuator's within 1 % per cycle; first-cycle mean power 0.159 / 0.171 / 0.181 W/m at
@@ -83,11 +89,11 @@ class FinRayConfig:
     """Numerical time step (s): one cycle at 2 Hz in 1000 steps [derived, REFERENCE.md]."""
     cells_per_length: int = 32
     """Grid cells per ray length in the uniform core (the paper's finest is 1/0.038 = 26)."""
-    upstream: float = 3.0
+    upstream: float = 8.0
     """Domain extent upstream of the mean root position, in L."""
-    downstream: float = 8.0
+    downstream: float = 20.0
     """Domain extent downstream of the mean root position, in L."""
-    half_height: float = 4.0
+    half_height: float = 12.0
     """Domain half height around the mean root position, in L."""
     core: tuple[float, float, float] = (1.0, 2.5, 1.5)
     """Uniform core box (upstream, downstream, half height) around the mean root, in L:
@@ -98,9 +104,10 @@ class FinRayConfig:
     x = -0.75 L up to epsilon ~ 0.015. (Measured: with the core +-1 L a random policy
     of the paper's action bound drove the tip beyond |y| = 0.9 L within 52 control
     steps.)"""
-    stretch_ratio: float = 1.05
+    stretch_ratio: float = 1.1
     """Largest growth factor of cells outside the core; 1 gives a uniform grid over the
-    whole domain."""
+    whole domain (measured: 1.05 and 1.1 give the same first-cycle thrust and power to
+    4 digits, with 1.1 needing 25 % fewer cells)."""
     ray: BilaminarRayParams = field(default_factory=BilaminarRayParams)
     """Dimensions and materials of the bilaminar ray."""
     n_elements: int = 40
