@@ -73,6 +73,23 @@ def test_interpolation_is_exact_for_linear_fields():
     np.testing.assert_allclose(got[:, 1], -0.5 + 4.0 * p[:, 0] + 1.5 * p[:, 1], atol=1e-13)
 
 
+@pytest.mark.parametrize("grid_name", GRIDS)
+def test_projected_velocity_at_the_points_from_the_potential_on_their_box(grid_name):
+    """J (u - G phi) with phi on the markers' box only equals J of the projected field."""
+    fluid = small_channel(grid_name)
+    markers = Markers.build(fluid.grid, *plate())
+    rng = np.random.default_rng(5)
+    u, v = fluid.state.u + 0.01 * rng.standard_normal(fluid.state.u.shape), fluid.state.v.copy()
+    phi = fluid.poisson.solve(fluid.divergence(u, v))
+    projected_u, projected_v = u.copy(), v.copy()
+    fluid.subtract_gradient(projected_u, projected_v, phi)
+    xs, ys = markers.box
+    at_points = markers.interpolate_projected(u, v, phi[xs, ys], fluid.inv_cx, fluid.inv_cy)
+    np.testing.assert_allclose(at_points, markers.interpolate(projected_u, projected_v), rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        fluid.subtract_gradient(u[:, ::2], v[:, ::2], phi)
+
+
 def test_points_near_the_boundary_or_outside_the_uniform_core_are_rejected():
     fluid = small_channel()
     with pytest.raises(ValueError, match="inside the domain"):

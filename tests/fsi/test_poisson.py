@@ -88,3 +88,24 @@ def test_local_right_hand_side(grid_name):
     rhs[5:9, 3:6] = np.random.default_rng(3).standard_normal((4, 3))
     exact = spla.spsolve(solver.operator().tocsc(), rhs.ravel()).reshape(grid.shape)
     assert np.max(np.abs(solver.solve(rhs) - exact)) <= 1e-10 * np.max(np.abs(exact))
+
+
+@pytest.mark.parametrize("grid_name", GRIDS)
+@pytest.mark.parametrize(("x_sides", "y_sides"), SIDES)
+@pytest.mark.parametrize("method", ["auto", "dense", "lines"])
+def test_spectral_halves_add_and_synthesise_on_a_box(grid_name, x_sides, y_sides, method):
+    """solve = synthesise(solve_spectral); coefficients of two right-hand sides add to those
+    of their sum; a box synthesis equals the box of the whole field."""
+    grid = GRIDS[grid_name]
+    solver = PoissonSolver(grid, x_sides, y_sides, method=method)
+    rng = np.random.default_rng(4)
+    a = rng.standard_normal(grid.shape)
+    b = np.zeros(grid.shape)
+    b[6:9, 4:7] = rng.standard_normal((3, 3))  # a local source: the sparse forward path
+    hat = solver.solve_spectral(a) + solver.solve_spectral(b)
+    whole = solver.solve(a + b)
+    assert np.max(np.abs(solver.synthesise(hat) - whole)) <= 1e-10 * np.max(np.abs(whole))
+    xs, ys = slice(3, 11), slice(2, 9)
+    box = solver.synthesise_box(hat, xs, ys)
+    assert box.shape == (8, 7)
+    assert np.max(np.abs(box - whole[xs, ys])) <= 1e-10 * np.max(np.abs(whole))

@@ -126,16 +126,18 @@ def _flux(a: float, m2: float, m1: float, p1: float, p2: float) -> float:
 # fastmath (reassociation, FMA) makes this kernel ~25 % faster and changes results at
 # round-off only; the free stream stays exact because every difference is of equal values.
 @numba.njit(cache=True, fastmath=True)
-def _momentum_rhs(u, v, xu, xv, yu, yv, nu, ru, rv, iu0, iu1, jv0, jv1):  # noqa: PLR0913
+def _momentum_rhs(u, v, xu, xv, yu, yv, inverse, nu, ru, rv, iu0, iu1, jv0, jv1):  # noqa: PLR0913
     """``N = -div(u u) + nu lap u`` on the faces ``iu0 <= i < iu1`` (u), ``jv0 <= j < jv1`` (v).
 
     ``u``, ``v`` carry ``G`` ghost layers (filled); ``ru``, ``rv`` are physical-shaped.
-    ``xu, yu`` / ``xv, yv`` are the ghosted node coordinates of ``u`` / ``v``: the
+    ``xu, yu`` / ``xv, yv`` are the ghosted node coordinates of ``u`` / ``v`` and
+    ``inverse`` the reciprocals of their spacings (no division in the loops): the
     ``u`` control volume spans the neighbouring cell centres in x and its cell in y,
     and likewise for ``v``. Each flux is evaluated once and differenced
     (conservative); transport velocities at the corners are linearly interpolated.
     On a uniform grid this is the textbook MAC scheme.
     """
+    inv_xu, inv_xv, inv_yu, inv_yv = inverse
     nxp1 = u.shape[0] - 2 * G
     ny = u.shape[1] - 2 * G
     nx = nxp1 - 1
@@ -149,9 +151,9 @@ def _momentum_rhs(u, v, xu, xv, yu, yv, nu, ru, rv, iu0, iu1, jv0, jv1):  # noqa
             fx[k, j] = _flux(a, u[i - 1, jj], u[i, jj], u[i + 1, jj], u[i + 2, jj])
     for k in range(iu1 - iu0):
         i = iu0 + k + G
-        width = xv[i] - xv[i - 1]
-        w = (xu[i] - xv[i - 1]) / width  # v -> u-node x interpolation weight
-        gx_high, gx_low = 1.0 / (xu[i + 1] - xu[i]), 1.0 / (xu[i] - xu[i - 1])
+        inv_width = inv_xv[i - 1]
+        w = (xu[i] - xv[i - 1]) * inv_width  # v -> u-node x interpolation weight
+        gx_high, gx_low = inv_xu[i], inv_xu[i - 1]
         fy_low = 0.0
         for j in range(-1, ny):
             jj = j + G  # corner between rows j and j + 1
@@ -159,11 +161,11 @@ def _momentum_rhs(u, v, xu, xv, yu, yv, nu, ru, rv, iu0, iu1, jv0, jv1):  # noqa
             fy = _flux(a, u[i, jj - 1], u[i, jj], u[i, jj + 1], u[i, jj + 2])
             if j >= 0:
                 c = u[i, jj]
-                height = yv[jj + 1] - yv[jj]
-                lap = (((u[i + 1, jj] - c) * gx_high - (c - u[i - 1, jj]) * gx_low) / width
-                       + ((u[i, jj + 1] - c) / (yu[jj + 1] - yu[jj])
-                          - (c - u[i, jj - 1]) / (yu[jj] - yu[jj - 1])) / height)
-                ru[iu0 + k, j] = (-(fx[k + 1, j] - fx[k, j]) / width - (fy - fy_low) / height
+                inv_height = inv_yv[jj]
+                lap = (((u[i + 1, jj] - c) * gx_high - (c - u[i - 1, jj]) * gx_low) * inv_width
+                       + ((u[i, jj + 1] - c) * inv_yu[jj]
+                          - (c - u[i, jj - 1]) * inv_yu[jj - 1]) * inv_height)
+                ru[iu0 + k, j] = (-(fx[k + 1, j] - fx[k, j]) * inv_width - (fy - fy_low) * inv_height
                                   + nu * lap)
             fy_low = fy
     # ---- v momentum: y-fluxes at cell centres, x-fluxes at corners
@@ -174,25 +176,25 @@ def _momentum_rhs(u, v, xu, xv, yu, yv, nu, ru, rv, iu0, iu1, jv0, jv1):  # noqa
             jj = jv0 - 1 + k + G
             a = 0.5 * (v[ii, jj] + v[ii, jj + 1])
             fyc[i, k] = _flux(a, v[ii, jj - 1], v[ii, jj], v[ii, jj + 1], v[ii, jj + 2])
-    for k in range(jv1 - jv0):
-        jj = jv0 + k + G
-        height = yu[jj] - yu[jj - 1]
-        w = (yv[jj] - yu[jj - 1]) / height  # u -> v-node y interpolation weight
-        gy_high, gy_low = 1.0 / (yv[jj + 1] - yv[jj]), 1.0 / (yv[jj] - yv[jj - 1])
-        fx_low = 0.0
-        for i in range(-1, nx):
-            ii = i + G  # corner between cells i and i + 1
+    # x-fluxes at the corners, a row of corners at a time (inner loops along the memory)
+    fx_low = np.empty(jv1 - jv0)
+    for i in range(-1, nx):
+        ii = i + G  # corners between cells i and i + 1
+        inv_width = inv_xu[ii]
+        for k in range(jv1 - jv0):
+            jj = jv0 + k + G
+            inv_height = inv_yu[jj - 1]
+            w = (yv[jj] - yu[jj - 1]) * inv_height  # u -> v-node y interpolation weight
             a = (1.0 - w) * u[ii + 1, jj - 1] + w * u[ii + 1, jj]
             fxc = _flux(a, v[ii - 1, jj], v[ii, jj], v[ii + 1, jj], v[ii + 2, jj])
             if i >= 0:
                 c = v[ii, jj]
-                width = xu[ii + 1] - xu[ii]
-                lap = (((v[ii + 1, jj] - c) / (xv[ii + 1] - xv[ii])
-                        - (c - v[ii - 1, jj]) / (xv[ii] - xv[ii - 1])) / width
-                       + ((v[ii, jj + 1] - c) * gy_high - (c - v[ii, jj - 1]) * gy_low) / height)
-                rv[i, jv0 + k] = (-(fxc - fx_low) / width - (fyc[i, k + 1] - fyc[i, k]) / height
+                lap = (((v[ii + 1, jj] - c) * inv_xv[ii]
+                        - (c - v[ii - 1, jj]) * inv_xv[ii - 1]) * inv_width
+                       + ((v[ii, jj + 1] - c) * inv_yv[jj] - (c - v[ii, jj - 1]) * inv_yv[jj - 1]) * inv_height)
+                rv[i, jv0 + k] = (-(fxc - fx_low[k]) * inv_width - (fyc[i, k + 1] - fyc[i, k]) * inv_height
                                   + nu * lap)
-            fx_low = fxc
+            fx_low[k] = fxc
 
 
 @numba.njit(cache=True)
@@ -319,8 +321,10 @@ class FluidSolver:
         self.xu, self.xv = _ghosted_coordinates(grid.xf, self.bc.x)
         self.yv, self.yu = _ghosted_coordinates(grid.yf, self.bc.y)
         self._inv_dx, self._inv_dy = 1.0 / grid.dx, 1.0 / grid.dy
-        self._inv_cx = np.r_[0.0, 1.0 / np.diff(grid.xc), 0.0]  # per x face; ends unused
-        self._inv_cy = np.r_[0.0, 1.0 / np.diff(grid.yc), 0.0]
+        self._inverse_spacings = tuple(1.0 / np.diff(c) for c in (self.xu, self.xv, self.yu, self.yv))
+        #: 1 / the distance between the centres either side of each x / y face (ends unused)
+        self.inv_cx = np.r_[0.0, 1.0 / np.diff(grid.xc), 0.0]
+        self.inv_cy = np.r_[0.0, 1.0 / np.diff(grid.yc), 0.0]
         px, py = self.bc.x[0] == "periodic", self.bc.y[0] == "periodic"
         # faces advanced by the momentum equation (the others are boundary data)
         self._iu = (0, nx) if px else (1, nx)
@@ -410,8 +414,8 @@ class FluidSolver:
         nx, ny = self.grid.shape
         ru = np.zeros((nx + 1, ny))
         rv = np.zeros((nx, ny + 1))
-        _momentum_rhs(u, v, self.xu, self.xv, self.yu, self.yv, self.nu, ru, rv,
-                      *self._iu, *self._jv)
+        _momentum_rhs(u, v, self.xu, self.xv, self.yu, self.yv, self._inverse_spacings, self.nu,
+                      ru, rv, *self._iu, *self._jv)
         return ru, rv
 
     def predict(self, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -469,11 +473,19 @@ class FluidSolver:
         """
         phi = self.poisson.solve(self.divergence(u, v))
         u, v = u.copy(), v.copy()
+        self.subtract_gradient(u, v, phi)
+        return u, v, phi
+
+    def subtract_gradient(self, u: np.ndarray, v: np.ndarray, phi: np.ndarray) -> None:
+        """``u -= G phi`` in place on ghosted fields (batched like :meth:`project`): the
+        interior faces, the outlet face with ``phi = 0`` on it, periodic wrap faces."""
+        if not (u.flags.c_contiguous and v.flags.c_contiguous):
+            raise ValueError("subtract_gradient works in place: u and v must be C-contiguous")
         nx, ny = self.grid.shape
         ub, vb = u.reshape(-1, *u.shape[-2:]), v.reshape(-1, *v.shape[-2:])
         phib = phi.reshape(-1, nx, ny)
         for b in range(ub.shape[0]):
-            _subtract_gradient(ub[b], vb[b], phib[b], self._inv_cx, self._inv_cy)
+            _subtract_gradient(ub[b], vb[b], phib[b], self.inv_cx, self.inv_cy)
         ui, vi = u[..., G:-G, G:-G], v[..., G:-G, G:-G]
         if self.bc.x[0] == "periodic":
             wrap = (phi[..., 0, :] - phi[..., -1, :]) / (self.xv[G] - self.xv[G - 1])
@@ -486,7 +498,6 @@ class FluidSolver:
             wrap = (phi[..., :, 0] - phi[..., :, -1]) / (self.yu[G] - self.yu[G - 1])
             vi[..., :, 0] -= wrap
             vi[..., :, ny] -= wrap
-        return u, v, phi
 
     def ghosted(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Physical-shaped fields ``(..., nx+1, ny)``, ``(..., nx, ny+1)`` with zero ghosts."""

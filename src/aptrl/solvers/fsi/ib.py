@@ -79,6 +79,7 @@ it allows is ``alpha |F|``: ~1e-7 m/s for the ray's loads in a developed flow,
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -169,6 +170,31 @@ def _scatter(force, scale, first, kernel, u, v):
                     field[i0 + a, j0 + b] += fa * kernel[k, c, 1, b]
 
 
+@numba.njit(cache=True)
+def _gather_gradient(phi, i0, j0, inv_cx, inv_cy, first, kernel, out):
+    """``out[k] -= J G phi`` at point ``k``, from ``phi`` given on the cell box whose first
+    cell is ``(i0, j0)``; ``inv_c*[f]`` is 1 / the centre distance across face ``f``."""
+    for k in range(first.shape[0]):
+        total = 0.0  # u nodes: faces i (cells i - 1, i) by cells j
+        for a in range(3):
+            i = first[k, 0, 0] + a
+            row = 0.0
+            for b in range(3):
+                j = first[k, 0, 1] + b
+                row += kernel[k, 0, 1, b] * (phi[i - i0, j - j0] - phi[i - 1 - i0, j - j0])
+            total += kernel[k, 0, 0, a] * inv_cx[i] * row
+        out[k, 0] -= total
+        total = 0.0  # v nodes: cells i by faces j (cells j - 1, j)
+        for a in range(3):
+            i = first[k, 1, 0] + a
+            row = 0.0
+            for b in range(3):
+                j = first[k, 1, 1] + b
+                row += kernel[k, 1, 1, b] * inv_cy[j] * (phi[i - i0, j - j0] - phi[i - i0, j - 1 - j0])
+            total += kernel[k, 1, 0, a] * row
+        out[k, 1] -= total
+
+
 @dataclass(frozen=True, eq=False)
 class Markers:
     """Lagrangian points on the grid: their kernel stencils, and ``J`` and ``S``.
@@ -213,6 +239,30 @@ class Markers:
         out = np.empty((self.size, 2))
         _gather(u, v, self.first, self.kernel, out)
         return out
+
+    @functools.cached_property
+    def box(self) -> tuple[slice, slice]:
+        """The cells whose potential ``J G phi`` reads: the stencils plus one cell across
+        the faces whose gradient they take."""
+        fu, fv = self.first[:, 0], self.first[:, 1]
+        xs = slice(int(min(fu[:, 0].min() - 1, fv[:, 0].min())), int(max(fu[:, 0].max(), fv[:, 0].max())) + 3)
+        ys = slice(int(min(fu[:, 1].min(), fv[:, 1].min() - 1)), int(max(fu[:, 1].max(), fv[:, 1].max())) + 3)
+        return xs, ys
+
+    def interpolate_projected(self, u: np.ndarray, v: np.ndarray, phi_box: np.ndarray,
+                              inv_cx: np.ndarray, inv_cy: np.ndarray) -> np.ndarray:
+        """``J (u - G phi)`` from ghosted ``u, v`` and ``phi`` on :attr:`box` only (the
+        gradient on the interior faces, as :meth:`.FluidSolver.subtract_gradient`)."""
+        out = self.interpolate(u, v)
+        xs, ys = self.box
+        _gather_gradient(phi_box, xs.start, ys.start, inv_cx, inv_cy, self.first, self.kernel, out)
+        return out
+
+    def spread_into(self, force: np.ndarray, factor: float, u: np.ndarray, v: np.ndarray) -> None:
+        """``u += factor S F`` on ghosted ``u, v`` in place."""
+        dx, dy = self.grid.core_spacing
+        scale = self.weights * (factor / (dx * dy))
+        _scatter(np.ascontiguousarray(force, dtype=float), scale, self.first, self.kernel, u, v)
 
     def spread(self, force: np.ndarray, factor: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """``factor S F``: ghosted force-density fields (zero ghosts) from ``(N, 2)`` forces
@@ -398,31 +448,42 @@ class StrongCoupling:
                 has to find the change of force over the step: with the contraction of
                 ``M`` (~1e-2) that usually meets the tolerance without a correction.
         """
-        fluid, n2 = self.fluid, 2 * markers.size
+        fluid, poisson, n2 = self.fluid, self.fluid.poisson, 2 * markers.size
         dt = fluid.dt if dt is None else float(dt)
         scale = dt / fluid.rho
         force = np.zeros(n2)
+        # u holds u* + dt/rho S F unprojected, phi_hat the potential of its divergence in
+        # the solver's eigenbasis. Until the force is final, the projected velocity is needed
+        # at the points only, so phi is synthesised on their box; the field once, at the end.
+        u, v = u_star.copy(), v_star.copy()
         if initial_force is not None:
             force = initial_force.ravel().astype(float)
-            du, dv = markers.spread(initial_force, scale)
-            u_star, v_star = u_star + du, v_star + dv
-        u, v, phi = fluid.project(u_star, v_star)
+            markers.spread_into(initial_force, scale, u, v)
+        phi_hat = poisson.solve_spectral(fluid.divergence(u, v))
+        xs, ys = markers.box
+
+        def at_points() -> np.ndarray:  # J P (u* + dt/rho S F)
+            return markers.interpolate_projected(u, v, poisson.synthesise_box(phi_hat, xs, ys),
+                                                 fluid.inv_cx, fluid.inv_cy).ravel()
+
         C = np.zeros((n2, n2)) if mobility is None else mobility
         alpha = self.alpha_per_dt * dt
         lu = scipy.linalg.lu_factor(self.fluid_matrix(markers, dt) + C + alpha * np.eye(n2))
         target = u_free.ravel()
-        slip = target - C @ force - alpha * force - markers.interpolate(u, v).ravel()
+        slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
             increment = scipy.linalg.lu_solve(lu, slip)
             force += increment
-            pu, pv, dphi = fluid.project(*markers.spread(increment.reshape(-1, 2), scale))
-            u += pu
-            v += pv
-            phi += dphi
+            du, dv = markers.spread(increment.reshape(-1, 2), scale)
+            phi_hat += poisson.solve_spectral(fluid.divergence(du, dv))  # a source near the points only
+            u += du
+            v += dv
             body = target - C @ force
-            slip = body - alpha * force - markers.interpolate(u, v).ravel()
+            slip = body - alpha * force - at_points()
             residual = float(np.max(np.abs(slip)))
             if residual <= self.tolerance:
+                phi = poisson.synthesise(phi_hat)
+                fluid.subtract_gradient(u, v, phi)
                 return CouplingResult(u, v, phi, force.reshape(-1, 2), body.reshape(-1, 2),
                                       residual, iteration)
             if not np.isfinite(residual):

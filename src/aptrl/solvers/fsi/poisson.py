@@ -142,18 +142,36 @@ class _Diagonalisation1D:
         """
         if self.transform is not None:
             return self.forward(a, axis)
+        nonzero = a != 0.0
         other = tuple(range(a.ndim - 1)) if axis == -1 else (*range(a.ndim - 2), a.ndim - 1)
-        support = np.flatnonzero(np.any(a != 0.0, axis=other))
+        support = np.flatnonzero(np.any(nonzero, axis=other))
         if 2 * support.size > a.shape[axis]:
             return self.forward(a, axis)
         M = self.forward_matrix[:, support]
-        return M @ a[..., support, :] if axis == -2 else a[..., support] @ M.T
+        if a.ndim != 2:
+            return M @ a[..., support, :] if axis == -2 else a[..., support] @ M.T
+        # one field: the lines across are zero outside the source's band too
+        lines = np.flatnonzero(np.any(nonzero, axis=0 if axis == -2 else 1))
+        out = np.zeros(a.shape)
+        if axis == -2:
+            out[:, lines] = M @ a[np.ix_(support, lines)]
+        else:
+            out[lines] = a[np.ix_(lines, support)] @ M.T
+        return out
 
     def backward(self, a: np.ndarray, axis: int) -> np.ndarray:
         if self.transform is not None:
             _, bwd, kind = self.transform
             return bwd(a, type=kind, axis=axis, norm="ortho", workers=1)
         return _apply(self.backward_matrix, a, axis)
+
+    def backward_part(self, a: np.ndarray, axis: int, part: slice) -> np.ndarray:
+        """``backward(a, axis)`` restricted to the entries ``part`` along ``axis``: with dense
+        eigenvectors only those rows of ``B`` are applied."""
+        if self.transform is not None:
+            whole = self.backward(a, axis)
+            return whole[..., part, :] if axis == -2 else whole[..., part]
+        return _apply(self.backward_matrix[part], a, axis)
 
 
 def _apply(M: np.ndarray, a: np.ndarray, axis: int) -> np.ndarray:
@@ -293,14 +311,39 @@ class PoissonSolver:
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """``phi`` with ``D G phi = rhs``; ``rhs`` is ``(..., nx, ny)``."""
+        return self.synthesise(self.solve_spectral(rhs))
+
+    # The two halves of a solve, for callers that need phi only in a small box until the
+    # last of several right-hand sides is known (the immersed-boundary coupling): the
+    # solution is linear, so coefficients of several solves add, and one synthesis gives
+    # the field of their sum.
+    def solve_spectral(self, rhs: np.ndarray) -> np.ndarray:
+        """The solution's coefficients in the eigenbasis of the diagonalised direction(s),
+        ``(..., nx, ny)``; lines of ``rhs`` that are all zero cost nothing."""
         if self.line_axis is not None:
-            spectral_axis = -1 if self.line_axis == 0 else -2
-            hat = self._spectral.forward_sparse(rhs, spectral_axis)
-            phi_hat = self._lines.solve(hat, -2 if self.line_axis == 0 else -1)
-            return self._spectral.backward(phi_hat, spectral_axis)
+            hat = self._spectral.forward_sparse(rhs, self._spectral_axis)
+            return self._lines.solve(hat, -2 if self.line_axis == 0 else -1)
         hat = self._y.forward(self._x.forward(rhs, -2), -1)
         hat *= self._inverse_eigenvalues
-        return self._y.backward(self._x.backward(hat, -2), -1)
+        return hat
+
+    def synthesise(self, phi_hat: np.ndarray) -> np.ndarray:
+        """``phi`` from the coefficients of :meth:`solve_spectral`."""
+        if self.line_axis is not None:
+            return self._spectral.backward(phi_hat, self._spectral_axis)
+        return self._y.backward(self._x.backward(phi_hat, -2), -1)
+
+    def synthesise_box(self, phi_hat: np.ndarray, xs: slice, ys: slice) -> np.ndarray:
+        """``synthesise(phi_hat)[..., xs, ys]`` at the cost of the box (dense directions)."""
+        if self.line_axis is not None:
+            if self._spectral_axis == -1:
+                return self._spectral.backward_part(phi_hat[..., xs, :], -1, ys)
+            return self._spectral.backward_part(phi_hat[..., :, ys], -2, xs)
+        return self._y.backward_part(self._x.backward_part(phi_hat, -2, xs), -1, ys)
+
+    @property
+    def _spectral_axis(self) -> int:
+        return -1 if self.line_axis == 0 else -2
 
     def operator(self) -> sp.csr_matrix:
         """The assembled 2-D operator on ``phi.ravel()`` (C order), for verification."""
