@@ -11,7 +11,8 @@ one pressure solve on the same grid (wall and CPU time: on a shared machine the 
 time of this process is the fairer figure), and memory: the peak of the Python/numpy
 allocations of building the simulation and its first 50 steps (tracemalloc, which is
 off while timing) and the process's peak resident set (interpreter, numba, LLVM and
-the earlier cases of the run included). Writes
+the earlier cases of the run included; the kernels are compiled in a child process
+first, so compilation does not count). Writes
 ``benchmarks/results/fsi_step.{json,csv,png}``.
 """
 
@@ -27,6 +28,8 @@ import csv  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 import timeit  # noqa: E402
 import tracemalloc  # noqa: E402
@@ -97,6 +100,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--full-episode", action="store_true")
     args = parser.parse_args()
+    # Compile (and cache) the numba kernels in a child first: a first run's compilation
+    # (LLVM) would otherwise count ~60 MB towards this process's peak memory.
+    warm_up = ("from aptrl.solvers.fsi.simulation import FinRaySimulation; s = FinRaySimulation(); "
+               "[s.step(0.0) for _ in range(3)]")
+    subprocess.run([sys.executable, "-c", warm_up], check=True)
     rows = [
         measure("default (stretched, dense FDM)", FinRayConfig(), args.steps, args.full_episode),
         measure("2x resolution", FinRayConfig(cells_per_length=64, n_elements=80), args.steps,

@@ -86,6 +86,7 @@ def test_projected_velocity_at_the_points_from_the_potential_on_their_box(grid_n
     xs, ys = markers.box
     at_points = markers.interpolate_projected(u, v, phi[xs, ys], fluid.inv_cx, fluid.inv_cy)
     np.testing.assert_allclose(at_points, markers.interpolate(projected_u, projected_v), rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(fluid.divergence_box(u, v, xs, ys), fluid.divergence(u, v)[xs, ys])
     with pytest.raises(ValueError, match="C-contiguous"):
         fluid.subtract_gradient(u[:, ::2], v[:, ::2], phi)
 

@@ -109,3 +109,17 @@ def test_spectral_halves_add_and_synthesise_on_a_box(grid_name, x_sides, y_sides
     box = solver.synthesise_box(hat, xs, ys)
     assert box.shape == (8, 7)
     assert np.max(np.abs(box - whole[xs, ys])) <= 1e-10 * np.max(np.abs(whole))
+
+
+@pytest.mark.parametrize("grid_name", GRIDS)
+@pytest.mark.parametrize("method", ["auto", "dense", "lines"])
+def test_a_source_given_on_its_box(grid_name, method):
+    grid = GRIDS[grid_name]
+    solver = PoissonSolver(grid, method=method)
+    xs, ys = slice(5, 9), slice(3, 7)
+    block = np.random.default_rng(6).standard_normal((4, 4))
+    rhs = np.zeros(grid.shape)
+    rhs[xs, ys] = block
+    whole = solver.solve(rhs)
+    from_box = solver.synthesise(solver.solve_spectral(block, (xs, ys)))
+    assert np.max(np.abs(from_box - whole)) <= 1e-10 * np.max(np.abs(whole))

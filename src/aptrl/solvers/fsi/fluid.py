@@ -461,6 +461,14 @@ class FluidSolver:
             _divergence(uf[b], vf[b], self._inv_dx, self._inv_dy, out[b])
         return out.reshape(*lead, *self.grid.shape)
 
+    def divergence_box(self, u: np.ndarray, v: np.ndarray, xs: slice, ys: slice) -> np.ndarray:
+        """``divergence(u, v)[xs, ys]`` of 2-D ghosted fields, at the cost of the box."""
+        out = np.empty((xs.stop - xs.start, ys.stop - ys.start))
+        _divergence(u[xs.start:xs.stop + 1 + 2 * G, ys.start:ys.stop + 2 * G],
+                    v[xs.start:xs.stop + 2 * G, ys.start:ys.stop + 1 + 2 * G],
+                    self._inv_dx[xs], self._inv_dy[ys], out)
+        return out
+
     def project(self, u: np.ndarray, v: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(u - G phi, v - G phi, phi)`` with ``D G phi = D u`` (new arrays).

@@ -475,7 +475,8 @@ class StrongCoupling:
             increment = scipy.linalg.lu_solve(lu, slip)
             force += increment
             du, dv = markers.spread(increment.reshape(-1, 2), scale)
-            phi_hat += poisson.solve_spectral(fluid.divergence(du, dv))  # a source near the points only
+            # the increment is a source on the box only
+            phi_hat += poisson.solve_spectral(fluid.divergence_box(du, dv, xs, ys), (xs, ys))
             u += du
             v += dv
             body = target - C @ force

@@ -317,9 +317,26 @@ class PoissonSolver:
     # last of several right-hand sides is known (the immersed-boundary coupling): the
     # solution is linear, so coefficients of several solves add, and one synthesis gives
     # the field of their sum.
-    def solve_spectral(self, rhs: np.ndarray) -> np.ndarray:
+    def solve_spectral(self, rhs: np.ndarray, box: tuple[slice, slice] | None = None) -> np.ndarray:
         """The solution's coefficients in the eigenbasis of the diagonalised direction(s),
-        ``(..., nx, ny)``; lines of ``rhs`` that are all zero cost nothing."""
+        ``(..., nx, ny)``; lines of ``rhs`` that are all zero cost nothing.
+
+        With ``box = (xs, ys)``, ``rhs`` is the block ``[xs, ys]`` of a right-hand side that
+        is zero elsewhere (a 2-D field; a source known to be local costs its box only).
+        """
+        if box is not None:
+            xs, ys = box
+            if self.line_axis is None or self._spectral.transform is not None:
+                full = np.zeros(self.grid.shape)
+                full[xs, ys] = rhs
+                return self.solve_spectral(full)
+            hat = np.zeros(self.grid.shape)
+            F = self._spectral.forward_matrix
+            if self._spectral_axis == -1:
+                hat[xs] = rhs @ F[:, ys].T
+            else:
+                hat[:, ys] = F[:, xs] @ rhs
+            return self._lines.solve(hat, -2 if self.line_axis == 0 else -1)
         if self.line_axis is not None:
             hat = self._spectral.forward_sparse(rhs, self._spectral_axis)
             return self._lines.solve(hat, -2 if self.line_axis == 0 else -1)
