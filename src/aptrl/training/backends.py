@@ -3,9 +3,10 @@
 A backend starts N workers, moves their transitions to the learner, publishes weights
 to them, hands out lock-step permits (SPT), reports per-worker telemetry and faults, and
 replaces a worker that died. :class:`LocalBackend` runs workers as processes on this
-machine with shared-memory transport (the default). Another backend (e.g. a cluster
-engine) implements the same methods with its own transport; the strategies in
-:mod:`aptrl.training.trainer` do not change.
+machine with shared-memory transport (the default);
+:class:`aptrl.training.ray_backend.RayBackend` runs them as Ray actors on a cluster with
+the same methods and its own transport. The strategies in :mod:`aptrl.training.trainer`
+do not change.
 """
 
 from __future__ import annotations

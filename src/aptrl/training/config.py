@@ -9,7 +9,7 @@ from typing import Any
 from aptrl.config import ConfigError
 
 STRATEGIES = ("st", "spt", "apt")
-BACKENDS = ("local",)
+BACKENDS = ("local", "ray")
 
 ENV_ALIASES = {"ks": "aptrl/KS-v0", "finray": "aptrl/FinRay-v0", "target": "aptrl/Target-v0"}
 
@@ -149,7 +149,10 @@ class TrainConfig:
     ring_capacity: int = 4096
     """Transitions each worker's shared-memory ring holds before the worker must wait for a drain."""
     backend: str = "local"
-    """Where workers run: local (processes on this machine)."""
+    """Where workers run: local (processes on this machine) or ray (Ray actors, on a cluster)."""
+    ray_address: str = ""
+    """Ray backend: the cluster to join ("auto", "ray://host:10001"); empty starts a private
+    local Ray instance for the run."""
     progress: bool = True
     """Show a live progress bar."""
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
@@ -160,6 +163,13 @@ class TrainConfig:
             raise ConfigError(f"strategy must be one of {STRATEGIES}, got {self.strategy!r}")
         if self.backend not in BACKENDS:
             raise ConfigError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.backend == "ray":
+            from aptrl.training.ray_backend import ray_available
+
+            if not ray_available():
+                raise ConfigError("backend ray needs Ray installed: pip install 'aptrl[ray]'")
+        elif self.ray_address:
+            raise ConfigError(f"ray_address is for backend ray; backend is {self.backend!r}")
         from aptrl.agents import ALGOS
 
         if self.algo not in ALGOS:

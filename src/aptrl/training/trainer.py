@@ -20,7 +20,7 @@ import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -30,6 +30,9 @@ from aptrl.config import from_dict, to_dict
 from aptrl.envs.rewards import GSConstants, RewardSchedule, reward_fn
 from aptrl.replay.buffer import ReplayBuffer
 from aptrl.training.backends import LocalBackend
+
+if TYPE_CHECKING:
+    from aptrl.training.ray_backend import RayBackend
 from aptrl.training.config import TrainConfig
 from aptrl.training.evaluator import EvalRequest, EvalSetup, Evaluator
 from aptrl.training.limiter import UTDLimiter
@@ -203,18 +206,24 @@ class Trainer:
         )
 
     # ------------------------------------------------------------------ components
-    def _make_backend(self) -> LocalBackend:
-        return LocalBackend(
-            self.env_spec,
-            self.env_info,
-            self.agent.actor_spec(),
-            self.n_workers,
-            self.cfg.seed,
-            self.cfg.schedule.random_steps,
-            n_params=self.agent.actor_flat_weights().size,
-            ring_capacity=self.cfg.ring_capacity,
-            lockstep=self.cfg.strategy in ("st", "spt"),
-        )
+    def _make_backend(self) -> LocalBackend | RayBackend:
+        cfg = self.cfg
+        common: dict[str, Any] = {
+            "env_spec": self.env_spec,
+            "env_info": self.env_info,
+            "actor_spec": self.agent.actor_spec(),
+            "n_workers": self.n_workers,
+            "seed": cfg.seed,
+            "random_steps": cfg.schedule.random_steps,
+            "n_params": self.agent.actor_flat_weights().size,
+            "ring_capacity": cfg.ring_capacity,
+            "lockstep": cfg.strategy in ("st", "spt"),
+        }
+        if cfg.backend == "ray":
+            from aptrl.training.ray_backend import RayBackend
+
+            return RayBackend(**common, address=cfg.ray_address)
+        return LocalBackend(**common)
 
     @property
     def interactions(self) -> int:

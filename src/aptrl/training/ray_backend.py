@@ -1,0 +1,385 @@
+"""Environment workers as Ray actors: the same backend interface, placed by a Ray cluster.
+
+When one machine's cores are not enough for the simulations, ``--backend ray`` runs each
+environment worker as a Ray actor (one CPU each) wherever the cluster has room, while
+the learner, the replay buffer and the evaluator stay in the driver process. The
+strategies (:mod:`aptrl.training.trainer`) do not change: this class has the methods of
+:class:`aptrl.training.backends.LocalBackend`.
+
+Inside an actor the worker loop is the local one (:class:`aptrl.training.worker.EnvWorker`)
+running in a thread, with in-process stand-ins for the shared-memory channels: a bounded
+row buffer instead of the ring, a weight slot instead of the board, a thread event for
+stop, a semaphore for the lock-step permits. Other actor threads (a threaded actor,
+``max_concurrency``) serve the learner's calls:
+
+* transitions: the learner keeps one ``take`` call outstanding per worker and collects
+  the ones that have finished (``ray.wait(timeout=0)``), so it never waits for a worker.
+  A ``take`` returns once rows are buffered or after ``take_wait`` seconds, with the
+  worker's telemetry and fault messages; a full buffer makes the worker wait (counted
+  as wait time), as a full ring does;
+* weights: published once per version into the object store (``ray.put``) and handed to
+  every actor, which swaps them in between two steps;
+* lock-step permits (ST/SPT): ``release`` calls add permits to the actor's semaphore.
+
+Faults: env faults are handled in the worker as locally. An actor that dies (its process
+killed, its node lost) is seen by the failed ``run`` call and replaced by a new actor
+that keeps the random-action phase and the lock-step permits the old one had left;
+transitions it had buffered but not yet handed over are lost (at most ``capacity``).
+
+Where Ray runs: ``address=""`` starts a private local Ray instance for the run (shut
+down at the end); ``"auto"`` or ``"ray://host:10001"`` joins a running cluster, whose
+nodes must have aptrl installed (the same version); start its nodes with
+``RAY_worker_niceness=0`` where the simulations share cores with other work (Ray's default
+niceness 15 starves them). Workers use one thread each (the thread variables are set
+through the actors' runtime environment).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import socket
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from aptrl.replay.buffer import transition_dtype
+from aptrl.replay.transport import RowLayout
+from aptrl.training.backends import _SINGLE_THREAD_ENV, worker_seed
+from aptrl.training.worker import N_STATS, EnvInfo, EnvSpec, WorkerChannels, WorkerSetup
+
+try:  # optional dependency: pip install 'aptrl[ray]'
+    import ray
+except ImportError:  # pragma: no cover - exercised only without ray
+    ray = None  # type: ignore[assignment]
+
+
+def ray_available() -> bool:
+    return ray is not None
+
+
+# -- in-actor channels ---------------------------------------------------------------------------
+class RowBuffer:
+    """Bounded FIFO of transition rows between the worker thread and ``take`` calls."""
+
+    def __init__(self, layout: RowLayout, capacity: int) -> None:
+        self.layout = layout
+        self.capacity = int(capacity)
+        self._rows = np.empty((self.capacity, layout.width))
+        self._n = 0
+        self._ready = threading.Condition()
+
+    def push_row(self, row: np.ndarray, should_stop: Any = None) -> float:
+        """Append one row, waiting while the buffer is full; returns the seconds waited."""
+        waited = 0.0
+        with self._ready:
+            while self._n >= self.capacity:
+                if should_stop is not None and should_stop():
+                    return waited
+                t0 = time.perf_counter()
+                self._ready.wait(0.001)
+                waited += time.perf_counter() - t0
+            self._rows[self._n] = row
+            self._n += 1
+            self._ready.notify_all()
+        return waited
+
+    def take(self, timeout: float) -> np.ndarray:
+        """All buffered rows (possibly none after ``timeout`` seconds)."""
+        with self._ready:
+            if self._n == 0:
+                self._ready.wait(timeout)
+            out = self._rows[: self._n].copy()
+            self._n = 0
+            self._ready.notify_all()
+        return out
+
+
+class WeightSlot:
+    """The latest published actor weights and their version (the board's interface)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._flat: np.ndarray | None = None
+        self._version = -1
+
+    def publish(self, flat: np.ndarray, version: int) -> None:
+        with self._lock:
+            self._flat, self._version = flat, int(version)
+
+    def version(self) -> int:
+        return self._version
+
+    def read(self) -> tuple[np.ndarray, int]:
+        with self._lock:
+            assert self._flat is not None, "read before the first publish"
+            return self._flat, self._version
+
+
+class FaultBox:
+    """Fault messages of the worker thread until the next ``take`` (the queue's interface)."""
+
+    def __init__(self, maxsize: int = 1000) -> None:
+        self._q: queue.Queue = queue.Queue(maxsize=maxsize)
+
+    def put_nowait(self, item: tuple[int, str]) -> None:
+        self._q.put_nowait(item)
+
+    def drain(self) -> list[tuple[int, str]]:
+        out = []
+        while True:
+            try:
+                out.append(self._q.get_nowait())
+            except queue.Empty:
+                return out
+
+
+class RayEnvWorker:
+    """Body of the worker actor (wrapped by ``ray.remote`` in :class:`RayBackend`)."""
+
+    def __init__(self, setup: WorkerSetup, width_dtype: np.dtype, capacity: int, permits: int | None) -> None:
+        self.setup = setup
+        self.k = setup.worker_id
+        self.buffer = RowBuffer(RowLayout(width_dtype), capacity)
+        self.weights = WeightSlot()
+        self.stop_event = threading.Event()
+        self.stats_raw = bytearray((self.k + 1) * N_STATS * 8)  # the worker writes row k
+        self.faults = FaultBox()
+        self.permits = None if permits is None else threading.Semaphore(permits)
+
+    def run(self) -> None:
+        """The worker loop; returns when stopped, raises when the worker crashed."""
+        import torch
+
+        from aptrl.training.worker import EnvWorker
+
+        torch.set_num_threads(1)
+        channels = WorkerChannels(self.buffer, self.weights, self.stop_event, self.stats_raw, self.faults,
+                                  self.permits)
+        try:
+            EnvWorker(self.setup, channels).run(parent_pid=None)
+        except Exception as exc:
+            self.faults.put_nowait((self.k, f"worker {self.k} crashed: {exc!r}"))
+            raise
+
+    def take(self, timeout: float) -> tuple[np.ndarray, np.ndarray, list[tuple[int, str]]]:
+        rows = self.buffer.take(timeout)
+        stats = np.frombuffer(self.stats_raw, dtype=np.float64).reshape(-1, N_STATS)[self.k].copy()
+        return rows, stats, self.faults.drain()
+
+    def set_weights(self, flat: np.ndarray, version: int) -> None:
+        self.weights.publish(np.array(flat, dtype=np.float32), version)  # the store's copy is read-only
+
+    def release(self, steps: int, flat: np.ndarray | None = None, version: int = -1) -> None:
+        """Lock-step permits, after the weights they must act with (one call: the calls of a
+        threaded actor run in no fixed order)."""
+        assert self.permits is not None, "release on a worker that is not in lock-step mode"
+        if flat is not None:
+            self.set_weights(flat, version)
+        for _ in range(int(steps)):
+            self.permits.release()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def where(self) -> tuple[str, int]:
+        return socket.gethostname(), os.getpid()
+
+
+# -- the backend -----------------------------------------------------------------------------------
+class RayBackend:
+    """Workers as Ray actors; the interface of :class:`~aptrl.training.backends.LocalBackend`."""
+
+    def __init__(
+        self,
+        env_spec: EnvSpec,
+        env_info: EnvInfo,
+        actor_spec: Any,
+        n_workers: int,
+        seed: int,
+        random_steps: int,
+        n_params: int,
+        ring_capacity: int = 4096,
+        lockstep: bool = False,
+        address: str = "",
+        take_wait: float = 0.05,
+    ) -> None:
+        if ray is None:
+            raise RuntimeError("the ray backend needs Ray: pip install 'aptrl[ray]'")
+        self.env_spec, self.env_info, self.actor_spec = env_spec, env_info, actor_spec
+        self.n_workers = int(n_workers)
+        self.seed = int(seed)
+        self.random_steps_per_worker = -(-int(random_steps) // self.n_workers)
+        self.capacity = int(ring_capacity)
+        self.lockstep = lockstep
+        self.address = address
+        self.take_wait = float(take_wait)
+        self.dtype = transition_dtype(env_info.obs_dim, env_info.act_dim, len(env_info.physics_keys))
+        self.layout = RowLayout(self.dtype)
+        self.n_params = int(n_params)
+        self.actors: list[Any] = [None] * self.n_workers
+        self.runs: list[Any] = [None] * self.n_workers
+        self.takes: list[Any] = [None] * self.n_workers
+        self.locations: list[tuple[str, int]] = [("", 0)] * self.n_workers
+        self.restarts = [0] * self.n_workers
+        self.released = np.zeros(self.n_workers, dtype=np.int64)
+        self.received = np.zeros(self.n_workers, dtype=np.int64)
+        self.stats = np.zeros((self.n_workers, N_STATS))
+        self._faults: list[tuple[int, str]] = []
+        self._weights: tuple[Any, int] | None = None  # (object ref, version) last published
+        self._sent_version = [-1] * self.n_workers  # lock-step: the version each actor was sent
+        self._owns_ray = False
+        self._closed = False
+        self._actor_class: Any = None
+
+    # ------------------------------------------------------------------ life cycle
+    def _connect(self) -> None:
+        if ray.is_initialized():
+            return
+        if self.address:
+            ray.init(address=self.address, log_to_driver=True)
+        else:  # a private instance for this run, sized for its workers
+            # Ray runs workers at niceness 15 by default: on a machine whose cores are also
+            # busy (the learner, other jobs) they starve - measured: importing torch took
+            # 52 s instead of 2.7 s next to two busy processes on 2 cores.
+            os.environ.setdefault("RAY_worker_niceness", "0")
+            ray.init(num_cpus=self.n_workers, include_dashboard=False, log_to_driver=True)
+            self._owns_ray = True
+
+    def _spawn(self, k: int, permits: int | None) -> None:
+        steps_done = int(self.received[k])
+        setup = WorkerSetup(
+            k,
+            self.env_spec,
+            self.env_info,
+            self.actor_spec,
+            worker_seed(self.seed, k, self.restarts[k]),
+            max(0, self.random_steps_per_worker - steps_done),
+        )
+        actor = self._actor_class.options(name=None, max_concurrency=4, num_cpus=1, max_restarts=0,
+                                          runtime_env={"env_vars": dict(_SINGLE_THREAD_ENV)}
+                                          ).remote(setup, self.dtype, self.capacity, permits)
+        if self._weights is not None and not self.lockstep:
+            actor.set_weights.remote(*self._weights)
+        self._sent_version[k] = -1  # lock-step: the first permits carry the weights
+        self.actors[k] = actor
+        self.runs[k] = actor.run.remote()
+        self.takes[k] = actor.take.remote(self.take_wait)
+
+    def start(self) -> None:
+        self._connect()
+        self._actor_class = ray.remote(RayEnvWorker)
+        for k in range(self.n_workers):
+            self._spawn(k, 0 if self.lockstep else None)
+        self.locations = ray.get([a.where.remote() for a in self.actors])
+
+    def check_health(self) -> list[int]:
+        """Replace actors whose worker loop ended (crash, killed process, lost node)."""
+        replaced: list[int] = []
+        if self._closed:
+            return replaced
+        ended, _ = ray.wait([r for r in self.runs if r is not None], num_returns=len(self.runs), timeout=0)
+        ended_ids = {ref.hex() for ref in ended}
+        for k, run in enumerate(self.runs):
+            if run is None or run.hex() not in ended_ids:
+                continue
+            try:
+                ray.get(run)
+                message = "worker loop returned"
+            except Exception as exc:  # RayActorError, RayTaskError: the reason for the log
+                message = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            self._faults.append((k, f"worker {k} ended ({message})"))
+            try:
+                ray.kill(self.actors[k])
+            except Exception:  # already gone
+                pass
+            self.restarts[k] += 1
+            replaced.append(k)
+            # every permit released and not received is still owed (buffered rows died with it)
+            self._spawn(k, max(0, int(self.released[k] - self.received[k])) if self.lockstep else None)
+        return replaced
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the actors (ask, wait, kill), then a private Ray instance. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        live = [a for a in self.actors if a is not None]
+        for actor in live:
+            try:
+                actor.stop.remote()
+            except Exception:
+                pass
+        runs = [r for r in self.runs if r is not None]
+        if runs:
+            ray.wait(runs, num_returns=len(runs), timeout=timeout)
+        for actor in live:
+            try:
+                ray.kill(actor)
+            except Exception:
+                pass
+        self.actors = [None] * self.n_workers
+        if self._owns_ray:
+            ray.shutdown()
+
+    # ------------------------------------------------------------------ data path
+    def drain(self) -> np.ndarray:
+        """Transitions of every finished ``take``; re-issues it. Never waits."""
+        pending = [t for t in self.takes if t is not None]
+        if not pending:
+            return np.empty(0, dtype=self.dtype)
+        done, _ = ray.wait(pending, num_returns=len(pending), timeout=0)
+        done_ids = {ref.hex() for ref in done}
+        parts = []
+        for k, ref in enumerate(self.takes):
+            if ref is None or ref.hex() not in done_ids:
+                continue
+            try:
+                rows, stats, faults = ray.get(ref)
+            except Exception:  # the actor died: check_health replaces it and re-issues
+                self.takes[k] = None
+                continue
+            self.stats[k] = stats
+            self._faults.extend(faults)
+            if len(rows):
+                self.received[k] += len(rows)
+                parts.append(self.layout.to_records(rows))
+            self.takes[k] = self.actors[k].take.remote(self.take_wait)
+        return np.concatenate(parts) if parts else np.empty(0, dtype=self.dtype)
+
+    def publish(self, flat: np.ndarray, version: int) -> None:
+        """APT: to every actor at once. Lock-step: with the next permits (:meth:`release_steps`)."""
+        self._connect()  # the trainer publishes version 0 before it starts the workers
+        self._weights = (ray.put(np.asarray(flat, dtype=np.float32)), int(version))
+        if self.lockstep:
+            return
+        for actor in self.actors:
+            if actor is not None:
+                actor.set_weights.remote(*self._weights)
+
+    def release_steps(self, steps: int) -> None:
+        """Lock-step mode: allow every worker ``steps`` more transitions, acted with the
+        weights published last (sent along when that actor does not have them yet)."""
+        for k, actor in enumerate(self.actors):
+            if self._weights is not None and self._sent_version[k] != self._weights[1]:
+                actor.release.remote(steps, *self._weights)
+                self._sent_version[k] = self._weights[1]
+            else:
+                actor.release.remote(steps)
+            self.released[k] += steps
+
+    def pending(self) -> int:
+        """Lock-step mode: transitions released but not yet drained."""
+        return int(self.released.sum() - self.received.sum())
+
+    def faults(self) -> list[tuple[int, str]]:
+        out, self._faults = self._faults, []
+        return out
+
+    def worker_stats(self) -> np.ndarray:
+        return self.stats.copy()
+
+    def pids(self) -> list[int]:
+        return [pid for _, pid in self.locations]

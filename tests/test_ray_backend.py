@@ -1,0 +1,118 @@
+"""The Ray backend: the strategies, worker replacement and the CLI with workers as Ray actors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from aptrl.config import ConfigError  # noqa: E402
+from aptrl.replay.buffer import transition_dtype  # noqa: E402
+from aptrl.replay.transport import RowLayout  # noqa: E402
+from aptrl.training.ray_backend import RowBuffer  # noqa: E402
+from aptrl.training.trainer import Trainer  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_training import config, read_csv  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One local Ray instance for the module's runs (a backend joins it and leaves it up)."""
+    os.environ.setdefault("RAY_worker_niceness", "0")
+    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.mark.parametrize("strategy, workers", [("apt", 2), ("spt", 2)])
+def test_strategies_run_with_workers_as_ray_actors(tmp_path, ray_instance, strategy, workers):
+    trainer = Trainer(config(tmp_path, backend="ray", strategy=strategy, workers=workers))
+    result = trainer.run()
+    assert result.interactions == 600 and not result.interrupted
+    assert trainer.buffer.total_inserted == 600
+    stored = trainer.buffer.stored()
+    assert set(np.unique(stored["worker_id"])) == set(range(workers))
+    acted = stored["policy_version"][stored["policy_version"] >= 0]
+    assert acted.size and acted.max() > 0  # the actors picked up published weights
+    metrics = read_csv(Path(result.run_dir) / "metrics.csv")
+    assert float(metrics[-1]["worker_busy_mean"]) > 0.0  # telemetry travels with the transitions
+    if strategy == "spt":  # lock-step: weights reach the actors before the permits that use them
+        lags = [float(r["policy_lag_max"]) for r in metrics if r["policy_lag_max"] not in ("", "nan")]
+        assert lags and max(lags) <= 1.0
+
+
+@pytest.mark.parametrize("strategy", ["apt", "spt"])
+def test_a_dead_ray_actor_is_replaced(tmp_path, ray_instance, strategy):
+    marker = tmp_path / "crashed"
+    cfg = config(
+        tmp_path,
+        backend="ray",
+        env="aptrl/Faulty-v0",
+        env_kwargs={"crash_at": 50, "crash_marker": str(marker)},
+        strategy=strategy,
+        workers=2,
+        interactions=400,
+    )
+    result = Trainer(cfg).run()
+    assert marker.exists() and result.interactions == 400  # SPT: the lost permits were re-issued
+    metrics = read_csv(Path(result.run_dir) / "metrics.csv")
+    assert int(metrics[-1]["worker_restarts"]) >= 1
+    assert "died and was replaced" in (Path(result.run_dir) / "events.log").read_text()
+
+
+def test_env_faults_reach_the_learner_from_ray_actors(tmp_path, ray_instance):
+    cfg = config(tmp_path, backend="ray", env="aptrl/Faulty-v0", env_kwargs={"raise_every": 37},
+                 workers=2, interactions=300)
+    result = Trainer(cfg).run()
+    assert result.interactions == 300
+    assert "simulated solver divergence" in (Path(result.run_dir) / "events.log").read_text()
+
+
+def test_ray_address_needs_the_ray_backend(tmp_path):
+    with pytest.raises(ConfigError, match="ray_address"):
+        config(tmp_path, ray_address="auto").validate()
+
+
+def test_row_buffer_waits_when_full_and_take_frees_it():
+    layout = RowLayout(transition_dtype(2, 1, 0))
+    buffer = RowBuffer(layout, capacity=3)
+    for k in range(3):
+        assert buffer.push_row(np.full(layout.width, k)) == 0.0
+    taken: list[np.ndarray] = []
+    timer = threading.Timer(0.05, lambda: taken.append(buffer.take(0.0)))
+    timer.start()
+    waited = buffer.push_row(np.full(layout.width, 3.0))  # full: waits for the take
+    timer.join()
+    assert waited > 0.02
+    np.testing.assert_array_equal(taken[0][:, 0], [0, 1, 2])
+    np.testing.assert_array_equal(buffer.take(0.0)[:, 0], [3])
+    t0 = time.perf_counter()
+    assert buffer.take(0.05).shape == (0, layout.width)  # empty: returns after the timeout
+    assert time.perf_counter() - t0 >= 0.04
+    for _ in range(3):
+        buffer.push_row(np.zeros(layout.width))
+    assert buffer.push_row(np.zeros(layout.width), should_stop=lambda: True) == 0.0  # stop: no wait
+
+
+def test_cli_trains_on_a_private_ray_instance(tmp_path):
+    """``--backend ray`` without an address starts Ray for the run and shuts it down after."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "aptrl", "train", "target", "--backend", "ray", "--strategy", "apt",
+           "--workers", "2", "--interactions", "300", "--eval.every", "0", "--eval.episodes", "1",
+           "--agent.hidden", "32,32", "--agent.batch-size", "32", "--schedule.learning-starts", "100",
+           "--schedule.random-steps", "100", "--progress", "false", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    status = (out / "status.json").read_text()
+    assert '"finished"' in status
+    rows = read_csv(out / "metrics.csv")
+    assert int(rows[-1]["interactions"]) == 300
