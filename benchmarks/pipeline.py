@@ -13,7 +13,10 @@
 
     python benchmarks/pipeline.py --parts transport   # or --parts scaling
 
-Writes results/pipeline_transport.{csv,json} and results/pipeline_scaling.{csv,json,png}.
+    python benchmarks/pipeline.py --backend ray --workers 1,2,4,8,16   # workers as Ray actors
+
+Writes results/pipeline_transport.{csv,json} and results/pipeline_scaling.{csv,json,png}
+(``_ray`` appended to the names for ``--backend ray``).
 """
 
 from __future__ import annotations
@@ -27,9 +30,10 @@ from harness import RESULTS, machine, run, steady, write
 NEVER = 10**12
 
 
-def transport(tmp: Path, workers: int, interactions: int) -> dict:
+def transport(tmp: Path, workers: int, interactions: int, backend: str = "local") -> dict:
     r = run(
         {
+            "backend": backend,
             "env": "aptrl/Null-v0",
             "strategy": "apt",
             "workers": workers,
@@ -48,10 +52,12 @@ def transport(tmp: Path, workers: int, interactions: int) -> dict:
     }
 
 
-def scaling(tmp: Path, strategy: str, workers: int, seconds: float, cost: float, sigma: float) -> dict:
+def scaling(tmp: Path, strategy: str, workers: int, seconds: float, cost: float, sigma: float,
+            backend: str = "local") -> dict:
     ideal = workers / cost
     r = run(
         {
+            "backend": backend,
             "env": "target",
             "env_kwargs": {"dim": 4},
             "strategy": strategy,
@@ -74,7 +80,7 @@ def scaling(tmp: Path, strategy: str, workers: int, seconds: float, cost: float,
     }
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, backend: str = "local") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -96,7 +102,8 @@ def plot(rows: list[dict], path: Path) -> None:
     ax[0].set_ylabel("env transitions / s")
     ax[1].set_ylabel("fraction of ideal throughput")
     ax[1].set_ylim(0, 1.05)
-    fig.suptitle("sleep-cost env: lognormal step latency, mean 50 ms, sigma 0.5")
+    where = "" if backend == "local" else f", workers as {backend} actors"
+    fig.suptitle(f"sleep-cost env: lognormal step latency, mean 50 ms, sigma 0.5{where}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
@@ -107,22 +114,24 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=25.0, help="ideal duration of each scaling run")
     p.add_argument("--transport-interactions", type=int, default=300_000)
     p.add_argument("--parts", default="transport,scaling")
+    p.add_argument("--backend", default="local", choices=["local", "ray"], help="where the workers run")
     args = p.parse_args()
+    suffix = "" if args.backend == "local" else f"_{args.backend}"
     counts = [int(w) for w in args.workers.split(",")]
     rows = []
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for w in (1, 2) if "transport" in args.parts else ():
-            rows.append(transport(tmp, w, args.transport_interactions * w))
+            rows.append(transport(tmp, w, args.transport_interactions * w, args.backend))
             print(f"transport x{w}: {rows[-1]['per_worker_per_s']:.0f} transitions/s per worker", flush=True)
         for w in counts if "scaling" in args.parts else ():
             for strategy in ("apt", "spt"):
-                rows.append(scaling(tmp, strategy, w, args.seconds, 0.05, 0.5))
+                rows.append(scaling(tmp, strategy, w, args.seconds, 0.05, 0.5, args.backend))
                 print(f"scaling {strategy} x{w}: {rows[-1]['fraction_of_ideal']:.3f} of ideal", flush=True)
     by_part = {part: [r for r in rows if r["part"] == part] for part in ("transport", "scaling")}
     if by_part["transport"]:
         write(
-            "pipeline_transport",
+            "pipeline_transport" + suffix,
             by_part["transport"],
             {
                 "machine": machine(),
@@ -131,7 +140,7 @@ def main() -> None:
         )
     if by_part["scaling"]:
         write(
-            "pipeline_scaling",
+            "pipeline_scaling" + suffix,
             by_part["scaling"],
             {
                 "machine": machine(),
@@ -143,7 +152,7 @@ def main() -> None:
                 },
             },
         )
-        plot(rows, RESULTS / "pipeline_scaling.png")
+        plot(rows, RESULTS / f"pipeline_scaling{suffix}.png", args.backend)
 
 
 if __name__ == "__main__":

@@ -158,9 +158,10 @@ def test_energy_balance_over_a_cycle():
     assert fluid_power == pytest.approx(actuator_power, rel=0.05)
 
 
-# Cycle means of the first cycle from the impulsive start (thrust N/m, power W/m), measured:
-#   24 cells/L: -0.0258, 0.1585;  32: 0.0294, 0.1713;  48: 0.0391, 0.1809
-#   32 with dt/2: 0.0264, 0.1704;  32 with the domain 7 L x 4 L larger: 0.0289, 0.1693
+# Cycle means of the first cycle from the impulsive start (thrust N/m, power W/m), measured
+# on the default 28 L x 24 L domain:
+#   24 cells/L: -0.0277, 0.1558;  32: 0.0286, 0.1683;  48: 0.0387, 0.1781
+#   32 with dt/2: 0.0257, 0.1674;  32 with the domain doubled (56 L x 48 L): 0.0286, 0.1679
 # Later cycles differ by much more between all of these (cycle 2 thrust 0.039 to 0.098):
 # the separated wake at Re 3690 is sensitive to small perturbations, so a per-cycle mean
 # is only comparable before that sensitivity has grown, i.e. in the first cycle.
@@ -169,7 +170,7 @@ def test_energy_balance_over_a_cycle():
 @pytest.mark.slow
 def test_mean_thrust_and_power_converge_with_grid_and_time_step():
     """First-cycle means: grid differences shrink under refinement (the diffuse interface
-    makes power converge slowly, ~first order: 0.159, 0.171, 0.181); halving dt changes
+    makes power converge slowly, ~first order: 0.156, 0.168, 0.178); halving dt changes
     power by < 1 % and thrust by < 1 % of the force scale P / v."""
     base = FinRayConfig()
     grids = [_cycle_means(dataclasses.replace(base, cells_per_length=n, n_elements=m), 1,
@@ -183,10 +184,12 @@ def test_mean_thrust_and_power_converge_with_grid_and_time_step():
 
 @pytest.mark.slow
 def test_domain_size_sensitivity_of_mean_thrust():
-    """First-cycle mean thrust and power change by < 2 % when the domain grows from
-    11 L x 8 L to 17 L x 12 L (measured 1.8 % and 1.2 %)."""
+    """First-cycle mean thrust and power change by < 2 % when the default 28 L x 24 L domain
+    is doubled (measured < 0.1 % and 0.2 %; the former 11 L x 8 L default was 2.8 % off).
+    Over 95 developed cycles the doubling changes mean thrust by +0.4 +- 0.8 %
+    (``benchmarks/fsi_sensitivity.py --cycles 100``, too long for a test)."""
     base = FinRayConfig()
-    big = dataclasses.replace(base, upstream=5.0, downstream=12.0, half_height=6.0)
+    big = dataclasses.replace(base, upstream=16.0, downstream=40.0, half_height=24.0)
     thrust, power, _ = _cycle_means(base, 1, sinusoid)[0]
     thrust_big, power_big, _ = _cycle_means(big, 1, sinusoid)[0]
     assert thrust == pytest.approx(thrust_big, rel=0.02)

@@ -45,7 +45,7 @@ def plot_vorticity(sim: FinRaySimulation, path: str, limit: float | None = None,
     ax.set_xlabel("x / L")
     ax.set_ylabel("y / L")
     ax.set_title(f"vorticity, t = {sim.time:.3f} s ({sim.time * sim.config.motion.frequency:.2f}"
-                 f" cycles), Re = {sim.config.reynolds:.0f}, epsilon = {sim.epsilon:.4f}")
+                 f" cycles), Re = {sim.config.reynolds:.0f}, epsilon = {round(sim.epsilon, 4) + 0.0:.4f}")
     fig.colorbar(image, ax=ax, label="vorticity (1/s)", shrink=0.8)
     fig.tight_layout()
     fig.savefig(path, bbox_inches="tight")

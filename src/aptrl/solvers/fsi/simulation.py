@@ -35,10 +35,12 @@ domain doubled again (16 L, 40 L, +-24 L) thrust changes by < 0.1 % and power by
 rate changes neither to 4 digits.
 
 Accuracy (tests/fsi/test_simulation.py, slow): mean power into the fluid equals the
-actuator's within 1 % per cycle; first-cycle mean power 0.159 / 0.171 / 0.181 W/m at
-24 / 32 / 48 cells per L - the diffuse interface converges slowly, ~first order, so
-the default resolution carries an error of order 10 % in absolute power, while
-halving dt changes it by 0.5 %. The step-to-step thrust carries a high-frequency
+actuator's within 1 % per cycle; first-cycle mean power 0.156 / 0.168 / 0.178 W/m at
+24 / 32 / 48 cells per L (observed order 1.7; Richardson estimate 0.188), so the
+default resolution is ~10 % low in absolute power, while halving dt changes it by
+0.5 %. First-cycle thrust -0.028 / 0.029 / 0.039 N/m: 24 cells per L is outside the
+asymptotic range, and the default carries an error of order 25 % in net thrust, a small
+difference of large forces (a few % of the force scale P / v). The step-to-step thrust carries a high-frequency
 ripple (~15 % of its standard deviation) from the ray's nodes crossing grid cells, a
 known trait of diffuse-interface forces; sums over a control step (50 steps) average
 it out. From the second cycle on, cycle means depend sensitively on small
