@@ -116,3 +116,33 @@ def test_cli_trains_on_a_private_ray_instance(tmp_path):
     assert '"finished"' in status
     rows = read_csv(out / "metrics.csv")
     assert int(rows[-1]["interactions"]) == 300
+
+
+def test_interrupt_stops_the_ray_actors_and_checkpoints(tmp_path):
+    """SIGINT to a run on a private Ray instance: checkpoint, status, and no actor left."""
+    import json
+    import signal
+
+    from test_training import _alive
+
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "aptrl", "train", "target", "--backend", "ray", "--workers", "2",
+           "--interactions", "100000000", "--step-cost", "0.01", "--agent.hidden", "32,32",
+           "--schedule.learning-starts", "50", "--progress", "false", "--out", str(run)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 180
+    while not (run / "workers.json").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    assert (run / "workers.json").exists(), proc.communicate(timeout=30)[0][-3000:]
+    time.sleep(3)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out[-3000:]
+    pids = json.loads((run / "workers.json").read_text())["workers"]
+    assert len(pids) == 2
+    deadline = time.time() + 10
+    while [p for p in pids if _alive(p)] and time.time() < deadline:
+        time.sleep(0.2)
+    assert not [p for p in pids if _alive(p)], "Ray actors outlived the run"
+    assert json.loads((run / "status.json").read_text())["state"] == "interrupted"
+    assert (run / "checkpoints" / "checkpoint.pt").exists()
