@@ -47,14 +47,19 @@ preconditioner of a defect correction with the exact operator, started from a gu
 
     M = A_lattice + C + alpha I          (alpha: see below)
     u^{n+1} = P (u* + dt/rho S F_0),   r = U_free - C F - alpha F - J u^{n+1}
-    repeat: dF = M^-1 r, F += dF, u^{n+1} += dt/rho P S dF   (one pressure solve)
+    repeat: dF = M^-1 r, F += dF, u^{n+1} += dt/rho P S dF   (linear in dF)
             r = U_free - C F - alpha F - J u^{n+1}           (constraint residual)
     until max|r| <= tolerance.
 
-Each pass costs one pressure solve; the error contracts by the relative error of
-``M`` (measured for the ray: eigenvalues of ``M^-1 A`` in [0.990, 1.000]). With the
-warm start the first pass usually meets the tolerance, so a step costs two pressure
-solves (measured: 0.0 extra corrections on average over an episode); beyond
+The error contracts by the relative error of ``M`` per pass (measured for the ray:
+eigenvalues of ``M^-1 A`` in [0.990, 1.000]); with the warm start the first pass
+usually meets the tolerance (measured: 0.0 extra corrections on average over an
+episode). The projection is linear, so its potential is carried as the pressure
+solver's spectral coefficients: the first projection costs a full forward transform,
+each correction only the transform of its source on the points' box, and ``J u``
+needs the potential on that box alone (:meth:`.PoissonSolver.synthesise_box`); the
+field is synthesised once, when the force is final - a step costs one forward and one
+backward transform of the grid instead of two solves. Beyond
 ``max_iterations`` corrections :class:`CouplingNotConverged` is raised. ``M`` is
 reassembled when a point has moved by more than ``refresh_distance`` cells since the
 last assembly (default: any motion).

@@ -50,13 +50,11 @@ Sub-steps: the advection is explicit, so when the flow speeds up (large root off
 whip the tip) a numerical step is split into equal sub-steps that keep the CFL number
 below ``substep_cfl`` (:class:`FinRayConfig`); the caller still sees one step of ``dt``.
 
-Cost (``benchmarks/fsi_step.py``, one core of this 2-core machine): two pressure
-solves per step (the coupling warm-starts from the last force; the second has a
-source near the ray only), plus the momentum kernel, one lattice-Green assembly and
-two structure Newton solves: 5.6 ms per step = 4.9 pressure solves of 1.13 ms,
-21.8 s per 4000-step episode without sub-steps; on a uniform 6 L x 4 L grid of the
-same spacing (DCT pressure solve) 3.8 ms, but that domain changes the first-cycle
-thrust by 10 %. The stretched-grid pressure solve is dense BLAS work:
+Cost (``benchmarks/fsi_step.py``, one core of this 2-core machine): one full forward and
+one full backward transform of the pressure solver per step (the coupling works on the
+ray's box until its force is final, :mod:`.ib`), plus the momentum kernel, one
+lattice-Green assembly and two structure Newton solves: 4.19 ms per step = 3.4 pressure
+solves of 1.24 ms, 16.4 s per 4000-step episode without sub-steps. The stretched-grid pressure solve is dense BLAS work:
 run one simulation per process with ``OPENBLAS_NUM_THREADS=1`` (as the training
 backends set), since multi-threaded BLAS on shared cores was measured 10x slower.
 """
