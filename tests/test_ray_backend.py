@@ -52,21 +52,36 @@ def test_strategies_run_with_workers_as_ray_actors(tmp_path, ray_instance, strat
 
 @pytest.mark.parametrize("strategy", ["apt", "spt"])
 def test_a_dead_ray_actor_is_replaced(tmp_path, ray_instance, strategy):
+    """The actor dies after its random phase (50 steps each); its replacement acts with the
+    learner's weights at once, and in SPT steps the permits the dead one still owed."""
     marker = tmp_path / "crashed"
     cfg = config(
         tmp_path,
         backend="ray",
         env="aptrl/Faulty-v0",
-        env_kwargs={"crash_at": 50, "crash_marker": str(marker)},
+        env_kwargs={"crash_at": 80, "crash_marker": str(marker)},
         strategy=strategy,
         workers=2,
         interactions=400,
+        schedule={"collect_steps": 5},
     )
-    result = Trainer(cfg).run()
-    assert marker.exists() and result.interactions == 400  # SPT: the lost permits were re-issued
+    trainer = Trainer(cfg)
+    result = trainer.run()
+    assert marker.exists() and result.interactions == 400
+    backend = trainer.backend
+    assert sum(backend.restarts) == 1
+    if strategy == "spt":  # every permit released was collected, none twice
+        assert backend.received.sum() == backend.released.sum()
+    stored = trainer.buffer.stored()
+    assert len(np.unique(stored[["worker_id", "wall_time"]])) == len(stored)  # no duplicates
+    for k in range(2):  # past the random phase every row acted with published weights
+        rows = np.sort(stored[stored["worker_id"] == k], order="wall_time")
+        assert np.all(rows["policy_version"][50:] >= 0)
     metrics = read_csv(Path(result.run_dir) / "metrics.csv")
-    assert int(metrics[-1]["worker_restarts"]) >= 1
-    assert "died and was replaced" in (Path(result.run_dir) / "events.log").read_text()
+    assert int(metrics[-1]["worker_restarts"]) == 1
+    assert int(metrics[-1]["episodes"]) == max(int(r["episodes"]) for r in metrics)  # counters go on
+    events = (Path(result.run_dir) / "events.log").read_text()
+    assert "died and was replaced" in events and "ended (" in events
 
 
 def test_env_faults_reach_the_learner_from_ray_actors(tmp_path, ray_instance):

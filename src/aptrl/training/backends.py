@@ -55,8 +55,12 @@ def worker_seed(seed: int, worker_id: int, restart: int = 0) -> int:
     return int(seed) + 1000 * (worker_id + 1) + 100_003 * restart
 
 
-class LocalBackend:
-    """Worker processes on this machine (``spawn``), shared-memory rings and weight board."""
+class WorkerBackend:
+    """What every backend shares: who its workers are, and the lock-step counters.
+
+    Subclasses place and feed the workers (:class:`LocalBackend`,
+    :class:`aptrl.training.ray_backend.RayBackend`).
+    """
 
     def __init__(
         self,
@@ -70,27 +74,51 @@ class LocalBackend:
         ring_capacity: int = 4096,
         lockstep: bool = False,
     ) -> None:
-        self.ctx = mp.get_context("spawn")
         self.env_spec = env_spec
         self.env_info = env_info
         self.actor_spec = actor_spec
         self.n_workers = int(n_workers)
         self.seed = int(seed)
         self.random_steps_per_worker = -(-int(random_steps) // self.n_workers)
+        self.n_params = int(n_params)
+        self.ring_capacity = int(ring_capacity)
         self.lockstep = lockstep
-        dtype = transition_dtype(env_info.obs_dim, env_info.act_dim, len(env_info.physics_keys))
-        self.rings = [TransitionRing(self.ctx, dtype, ring_capacity) for _ in range(self.n_workers)]
-        self.weights = WeightBoard(self.ctx, n_params)
+        self.dtype = transition_dtype(env_info.obs_dim, env_info.act_dim, len(env_info.physics_keys))
+        self.restarts = [0] * self.n_workers
+        self.released = np.zeros(self.n_workers, dtype=np.int64)  # lock-step permits handed out
+        self.received = np.zeros(self.n_workers, dtype=np.int64)  # transitions drained per worker
+        self._closed = False
+
+    def _setup(self, k: int) -> WorkerSetup:
+        """Worker ``k``'s identity; a replacement keeps the random-action phase it had left."""
+        return WorkerSetup(
+            k,
+            self.env_spec,
+            self.env_info,
+            self.actor_spec,
+            worker_seed(self.seed, k, self.restarts[k]),
+            max(0, self.random_steps_per_worker - int(self.received[k])),
+        )
+
+    def pending(self) -> int:
+        """Lock-step mode: transitions released but not yet drained."""
+        return int(self.released.sum() - self.received.sum())
+
+
+class LocalBackend(WorkerBackend):
+    """Worker processes on this machine (``spawn``), shared-memory rings and weight board."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.ctx = mp.get_context("spawn")
+        self.rings = [TransitionRing(self.ctx, self.dtype, self.ring_capacity) for _ in range(self.n_workers)]
+        self.weights = WeightBoard(self.ctx, self.n_params)
         self.stop_event = self.ctx.Event()
         self.stats_raw = self.ctx.RawArray("d", self.n_workers * N_STATS)
         self.stats = np.frombuffer(self.stats_raw, dtype=np.float64).reshape(self.n_workers, N_STATS)
         self.fault_queue = self.ctx.Queue(maxsize=10_000)
         self.permits: list[Any] = [None] * self.n_workers
         self.procs: list[Any] = [None] * self.n_workers
-        self.restarts = [0] * self.n_workers
-        self.released = np.zeros(self.n_workers, dtype=np.int64)  # lock-step permits handed out
-        self.received = np.zeros(self.n_workers, dtype=np.int64)  # transitions drained per worker
-        self._closed = False
 
     # ------------------------------------------------------------------ life cycle
     def _spawn(self, k: int, outstanding: int = 0) -> None:
@@ -104,17 +132,7 @@ class LocalBackend:
             faults=self.fault_queue,
             permits=self.permits[k],
         )
-        # A replacement worker keeps the random-action phase it had left, not a new one.
-        steps_done = int(self.received[k])
-        setup = WorkerSetup(
-            k,
-            self.env_spec,
-            self.env_info,
-            self.actor_spec,
-            worker_seed(self.seed, k, self.restarts[k]),
-            max(0, self.random_steps_per_worker - steps_done),
-        )
-        args = (setup, channels, os.getpid())
+        args = (self._setup(k), channels, os.getpid())
         proc = self.ctx.Process(target=worker_main, args=args, name=f"aptrl-worker-{k}", daemon=True)
         with single_threaded_children():
             proc.start()
@@ -176,10 +194,6 @@ class LocalBackend:
             for _ in range(steps):
                 self.permits[k].release()
             self.released[k] += steps
-
-    def pending(self) -> int:
-        """Lock-step mode: transitions released but not yet drained."""
-        return int(self.released.sum() - self.received.sum())
 
     def faults(self) -> list[tuple[int, str]]:
         out = []

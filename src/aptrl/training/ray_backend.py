@@ -21,10 +21,13 @@ stop, a semaphore for the lock-step permits. Other actor threads (a threaded act
   every actor, which swaps them in between two steps;
 * lock-step permits (ST/SPT): ``release`` calls add permits to the actor's semaphore.
 
-Faults: env faults are handled in the worker as locally. An actor that dies (its process
-killed, its node lost) is seen by the failed ``run`` call and replaced by a new actor
-that keeps the random-action phase and the lock-step permits the old one had left;
-transitions it had buffered but not yet handed over are lost (at most ``capacity``).
+Faults: env faults are handled in the worker as locally. An actor whose worker loop ends
+(its process killed, its node lost, a crash outside ``env.step``) is seen by the finished
+``run`` call and replaced by a new actor that starts with the current weights and keeps
+the random-action phase and the lock-step permits the old one had left. Transitions it
+had buffered but not yet handed over are lost (at most two buffers: the one in the actor
+and a finished ``take`` not yet collected); in ST/SPT their permits are re-issued, so the
+budget is still collected in full.
 
 Where Ray runs: ``address=""`` starts a private local Ray instance for the run (shut
 down at the end); ``"auto"`` or ``"ray://host:10001"`` joins a running cluster, whose
@@ -38,6 +41,7 @@ from __future__ import annotations
 
 import os
 import queue
+import re
 import socket
 import threading
 import time
@@ -45,10 +49,9 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.replay.buffer import transition_dtype
 from aptrl.replay.transport import RowLayout
-from aptrl.training.backends import _SINGLE_THREAD_ENV, worker_seed
-from aptrl.training.worker import N_STATS, EnvInfo, EnvSpec, WorkerChannels, WorkerSetup
+from aptrl.training.backends import _SINGLE_THREAD_ENV, WorkerBackend
+from aptrl.training.worker import N_STATS, STAT_EPISODES, STAT_FAULTS, WorkerChannels, WorkerSetup
 
 try:  # optional dependency: pip install 'aptrl[ray]'
     import ray
@@ -56,8 +59,20 @@ except ImportError:  # pragma: no cover - exercised only without ray
     ray = None  # type: ignore[assignment]
 
 
+_CUMULATIVE = [STAT_EPISODES, STAT_FAULTS]  # worker counters that survive a replacement
+
+
 def ray_available() -> bool:
     return ray is not None
+
+
+def _reason(exc: BaseException) -> str:
+    """A dead actor's cause in one line: the task error's last line (Ray's header first lines
+    name the call and the pid, not the cause), without terminal colour codes."""
+    cause = getattr(exc, "cause", None)
+    text = repr(cause) if cause is not None else str(exc)
+    lines = [line for line in re.sub(r"\x1b\[[0-9;]*m", "", text).strip().splitlines() if line.strip()]
+    return f"{type(exc).__name__}: {lines[-1].strip() if lines else ''}"
 
 
 # -- in-actor channels ---------------------------------------------------------------------------
@@ -106,8 +121,10 @@ class WeightSlot:
         self._version = -1
 
     def publish(self, flat: np.ndarray, version: int) -> None:
+        """Keep ``flat`` if it is newer than what the slot holds (calls may arrive out of order)."""
         with self._lock:
-            self._flat, self._version = flat, int(version)
+            if int(version) > self._version:
+                self._flat, self._version = flat, int(version)
 
     def version(self) -> int:
         return self._version
@@ -139,15 +156,18 @@ class FaultBox:
 class RayEnvWorker:
     """Body of the worker actor (wrapped by ``ray.remote`` in :class:`RayBackend`)."""
 
-    def __init__(self, setup: WorkerSetup, width_dtype: np.dtype, capacity: int, permits: int | None) -> None:
+    def __init__(self, setup: WorkerSetup, dtype: np.dtype, capacity: int, permits: int | None,
+                 flat: np.ndarray | None = None, version: int = -1) -> None:
         self.setup = setup
         self.k = setup.worker_id
-        self.buffer = RowBuffer(RowLayout(width_dtype), capacity)
+        self.buffer = RowBuffer(RowLayout(dtype), capacity)
         self.weights = WeightSlot()
         self.stop_event = threading.Event()
         self.stats_raw = bytearray((self.k + 1) * N_STATS * 8)  # the worker writes row k
         self.faults = FaultBox()
         self.permits = None if permits is None else threading.Semaphore(permits)
+        if flat is not None:  # the weights in force when the actor was made, before any step
+            self.set_weights(flat, version)
 
     def run(self) -> None:
         """The worker loop; returns when stopped, raises when the worker crashed."""
@@ -189,49 +209,34 @@ class RayEnvWorker:
 
 
 # -- the backend -----------------------------------------------------------------------------------
-class RayBackend:
-    """Workers as Ray actors; the interface of :class:`~aptrl.training.backends.LocalBackend`."""
+class RayBackend(WorkerBackend):
+    """Workers as Ray actors; the interface of :class:`~aptrl.training.backends.LocalBackend`.
 
-    def __init__(
-        self,
-        env_spec: EnvSpec,
-        env_info: EnvInfo,
-        actor_spec: Any,
-        n_workers: int,
-        seed: int,
-        random_steps: int,
-        n_params: int,
-        ring_capacity: int = 4096,
-        lockstep: bool = False,
-        address: str = "",
-        take_wait: float = 0.05,
-    ) -> None:
+    Args (beyond :class:`~aptrl.training.backends.WorkerBackend`'s):
+        address: the cluster to join; empty starts a private local instance.
+        take_wait: seconds a ``take`` call waits in the actor for a first row.
+        start_timeout: seconds to wait for Ray to place the actors before giving up.
+    """
+
+    def __init__(self, *args: Any, address: str = "", take_wait: float = 0.05, start_timeout: float = 300.0,
+                 **kwargs: Any) -> None:
         if ray is None:
             raise RuntimeError("the ray backend needs Ray: pip install 'aptrl[ray]'")
-        self.env_spec, self.env_info, self.actor_spec = env_spec, env_info, actor_spec
-        self.n_workers = int(n_workers)
-        self.seed = int(seed)
-        self.random_steps_per_worker = -(-int(random_steps) // self.n_workers)
-        self.capacity = int(ring_capacity)
-        self.lockstep = lockstep
+        super().__init__(*args, **kwargs)
         self.address = address
         self.take_wait = float(take_wait)
-        self.dtype = transition_dtype(env_info.obs_dim, env_info.act_dim, len(env_info.physics_keys))
+        self.start_timeout = float(start_timeout)
         self.layout = RowLayout(self.dtype)
-        self.n_params = int(n_params)
         self.actors: list[Any] = [None] * self.n_workers
         self.runs: list[Any] = [None] * self.n_workers
         self.takes: list[Any] = [None] * self.n_workers
         self.locations: list[tuple[str, int]] = [("", 0)] * self.n_workers
-        self.restarts = [0] * self.n_workers
-        self.released = np.zeros(self.n_workers, dtype=np.int64)
-        self.received = np.zeros(self.n_workers, dtype=np.int64)
         self.stats = np.zeros((self.n_workers, N_STATS))
+        self._carry = np.zeros((self.n_workers, N_STATS))  # counters of replaced actors
         self._faults: list[tuple[int, str]] = []
         self._weights: tuple[Any, int] | None = None  # (object ref, version) last published
         self._sent_version = [-1] * self.n_workers  # lock-step: the version each actor was sent
         self._owns_ray = False
-        self._closed = False
         self._actor_class: Any = None
 
     # ------------------------------------------------------------------ life cycle
@@ -245,25 +250,16 @@ class RayBackend:
             # busy (the learner, other jobs) they starve - measured: importing torch took
             # 52 s instead of 2.7 s next to two busy processes on 2 cores.
             os.environ.setdefault("RAY_worker_niceness", "0")
-            ray.init(num_cpus=self.n_workers, include_dashboard=False, log_to_driver=True)
+            ray.init(address="local", num_cpus=self.n_workers, include_dashboard=False, log_to_driver=True)
             self._owns_ray = True
 
     def _spawn(self, k: int, permits: int | None) -> None:
-        steps_done = int(self.received[k])
-        setup = WorkerSetup(
-            k,
-            self.env_spec,
-            self.env_info,
-            self.actor_spec,
-            worker_seed(self.seed, k, self.restarts[k]),
-            max(0, self.random_steps_per_worker - steps_done),
-        )
-        actor = self._actor_class.options(name=None, max_concurrency=4, num_cpus=1, max_restarts=0,
+        """Actor ``k`` with the current weights and ``permits`` lock-step permits (None: APT)."""
+        weights = self._weights if self._weights is not None else (None, -1)
+        actor = self._actor_class.options(max_concurrency=4, num_cpus=1, max_restarts=0,
                                           runtime_env={"env_vars": dict(_SINGLE_THREAD_ENV)}
-                                          ).remote(setup, self.dtype, self.capacity, permits)
-        if self._weights is not None and not self.lockstep:
-            actor.set_weights.remote(*self._weights)
-        self._sent_version[k] = -1  # lock-step: the first permits carry the weights
+                                          ).remote(self._setup(k), self.dtype, self.ring_capacity, permits, *weights)
+        self._sent_version[k] = weights[1]
         self.actors[k] = actor
         self.runs[k] = actor.run.remote()
         self.takes[k] = actor.take.remote(self.take_wait)
@@ -273,7 +269,12 @@ class RayBackend:
         self._actor_class = ray.remote(RayEnvWorker)
         for k in range(self.n_workers):
             self._spawn(k, 0 if self.lockstep else None)
-        self.locations = ray.get([a.where.remote() for a in self.actors])
+        try:
+            self.locations = ray.get([a.where.remote() for a in self.actors], timeout=self.start_timeout)
+        except ray.exceptions.GetTimeoutError:
+            raise RuntimeError(
+                f"Ray did not place {self.n_workers} worker actors (1 CPU each) within {self.start_timeout:g} s; "
+                f"available: {ray.available_resources()}") from None
 
     def check_health(self) -> list[int]:
         """Replace actors whose worker loop ended (crash, killed process, lost node)."""
@@ -284,17 +285,21 @@ class RayBackend:
         ended_ids = {ref.hex() for ref in ended}
         for k, run in enumerate(self.runs):
             if run is None or run.hex() not in ended_ids:
+                if self.takes[k] is None and self.actors[k] is not None:  # a take failed, the loop runs
+                    self.takes[k] = self.actors[k].take.remote(self.take_wait)
                 continue
             try:
                 ray.get(run)
                 message = "worker loop returned"
             except Exception as exc:  # RayActorError, RayTaskError: the reason for the log
-                message = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                message = _reason(exc)
             self._faults.append((k, f"worker {k} ended ({message})"))
             try:
                 ray.kill(self.actors[k])
             except Exception:  # already gone
                 pass
+            # cumulative counters go on across the replacement, as in the local shared row
+            self._carry[k, _CUMULATIVE] = self.stats[k, _CUMULATIVE]
             self.restarts[k] += 1
             replaced.append(k)
             # every permit released and not received is still owed (buffered rows died with it)
@@ -312,17 +317,21 @@ class RayBackend:
                 actor.stop.remote()
             except Exception:
                 pass
-        runs = [r for r in self.runs if r is not None]
-        if runs:
-            ray.wait(runs, num_returns=len(runs), timeout=timeout)
-        for actor in live:
-            try:
-                ray.kill(actor)
-            except Exception:
-                pass
-        self.actors = [None] * self.n_workers
-        if self._owns_ray:
-            ray.shutdown()
+        try:
+            runs = [r for r in self.runs if r is not None]
+            if runs:
+                ray.wait(runs, num_returns=len(runs), timeout=timeout)
+        except Exception:  # the cluster is gone or failing: kill what can be killed
+            pass
+        finally:
+            for actor in live:
+                try:
+                    ray.kill(actor)
+                except Exception:
+                    pass
+            self.actors = [None] * self.n_workers
+            if self._owns_ray:
+                ray.shutdown()
 
     # ------------------------------------------------------------------ data path
     def drain(self) -> np.ndarray:
@@ -342,6 +351,7 @@ class RayBackend:
                 self.takes[k] = None
                 continue
             self.stats[k] = stats
+            self.stats[k, _CUMULATIVE] += self._carry[k, _CUMULATIVE]
             self._faults.extend(faults)
             if len(rows):
                 self.received[k] += len(rows)
@@ -369,10 +379,6 @@ class RayBackend:
             else:
                 actor.release.remote(steps)
             self.released[k] += steps
-
-    def pending(self) -> int:
-        """Lock-step mode: transitions released but not yet drained."""
-        return int(self.released.sum() - self.received.sum())
 
     def faults(self) -> list[tuple[int, str]]:
         out, self._faults = self._faults, []
