@@ -169,13 +169,52 @@ def cmd_report(argv: list[str]) -> int:
     )
     p.add_argument("runs", nargs="+", help="run folders")
     p.add_argument("--out", help="comparison figure path (default: first run's figures/compare.png)")
+    p.add_argument("--baseline", help="a baseline folder (aptrl baseline): fin-ray figures compare with its best cases")
     args = p.parse_args(argv)
     try:
-        for path in report(args.runs, Path(args.out) if args.out else None):
+        for path in report(args.runs, Path(args.out) if args.out else None, args.baseline):
             print(path)
     except FileNotFoundError as exc:
         print(f"aptrl report: error: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def cmd_replay(argv: list[str]) -> int:
+    from aptrl.analysis.replay import PAPER_SNAPSHOTS, replay_figures
+
+    p = argparse.ArgumentParser(
+        prog="aptrl replay",
+        description="Re-run a stored test episode of a fin-ray run (deterministic: its actions from "
+        "episodes/eval_NNNNN.npz, checked against its stored thrust and power) and draw the vorticity at "
+        "chosen control steps and the ray's shape over the last ones, beside the baseline's best sinusoid "
+        "(the paper's figures 6-7 and 10-11). Costs one episode of the solver (two with --baseline).",
+    )
+    p.add_argument("run", help="run folder")
+    p.add_argument("--eval", type=int, default=None, help="evaluation index (default: the last)")
+    p.add_argument("--episode", type=int, default=0, help="test episode of that evaluation (default 0)")
+    p.add_argument("--baseline", help="a baseline folder: replay its best sinusoid too")
+    p.add_argument("--case", choices=("thrust", "efficiency", "unactuated"),
+                   help="which best sinusoid (default: efficiency for efficiency rewards, thrust otherwise)")
+    p.add_argument("--snapshots", default=",".join(map(str, PAPER_SNAPSHOTS)),
+                   help="control steps of the vorticity panels (default: the paper's 60,65,70,75,80)")
+    p.add_argument("--last", type=int, default=20, help="ray shapes of the last N control steps (default 20)")
+    args = p.parse_args(argv)
+    try:
+        snapshots = [int(s) for s in args.snapshots.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--snapshots takes comma-separated control steps, got {args.snapshots!r}")
+    if args.last < 1:
+        p.error(f"--last must be >= 1, got {args.last}")
+    try:
+        written, diff = replay_figures(args.run, args.eval, args.episode, args.baseline, args.case, snapshots,
+                                       args.last)
+    except (FileNotFoundError, ValueError, RuntimeError) as exc:
+        print(f"aptrl replay: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"replay reproduces the stored episode: largest difference {diff:.2g} of max |C_P,i|")
+    for path in written:
+        print(path)
     return 0
 
 
@@ -185,6 +224,7 @@ COMMANDS = {
     "baseline": (cmd_baseline, "the sinusoidal-offset grid search on the fin ray"),
     "calibrate": (cmd_calibrate, "r_GS constants from a baseline"),
     "report": (cmd_report, "figures from run folders"),
+    "replay": (cmd_replay, "re-run a fin-ray test episode: vorticity and ray shapes"),
 }
 
 

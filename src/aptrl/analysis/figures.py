@@ -122,15 +122,21 @@ def telemetry(run: Run, out: Path) -> Path:
     return out
 
 
-def report(paths: Sequence[str | Path], out: Path | None = None) -> list[Path]:
+def report(paths: Sequence[str | Path], out: Path | None = None, baseline: str | Path | None = None) -> list[Path]:
     """Figures of each run into its ``figures/``; with several runs, a comparison into ``out``
-    (default: the first run's ``figures/compare.png``)."""
+    (default: the first run's ``figures/compare.png``). Fin-ray runs also get the paper's
+    control, reward-stage and trajectory figures (:mod:`aptrl.analysis.finray`), compared
+    with the best sinusoids of the ``baseline`` folder when one is given."""
+    from aptrl.analysis.finray import finray_figures, read_baseline
+
+    best = read_baseline(baseline) if baseline is not None else None
     runs = [load_run(p) for p in paths]
     written = []
     for run in runs:
         fig_dir = run.path / "figures"
         written.append(compare_learning_curves([run], fig_dir / "learning_curve.png", title=run.label))
         written.append(telemetry(run, fig_dir / "telemetry.png"))
+        written.extend(finray_figures(run, best))
     if len(runs) > 1:
         target = out or runs[0].path / "figures" / "compare.png"
         written.append(compare_learning_curves(runs, target))

@@ -43,6 +43,16 @@ class Case:
     def name(self) -> str:
         return f"eps{self.epsilon0:.4f}_phi{int(round(self.phi_deg)):03d}"
 
+    def offset(self, env: Any, i: int) -> np.ndarray:
+        """epsilon(t) = epsilon0 sin(2 pi f t + phi) at the ends of the numerical steps of
+        control step ``i`` (1-based) of a FinRay-v0 ``env``; ``i = 0``: the offset at t = 0."""
+        c = env.config
+        omega, phi = 2 * math.pi * c.motion.frequency, math.radians(self.phi_deg)
+        if i == 0:
+            return np.array([self.epsilon0 * math.sin(phi)])
+        t = ((i - 1) * env.n + np.arange(1, env.n + 1)) * c.dt
+        return self.epsilon0 * np.sin(omega * t + phi)
+
 
 #: the unactuated ray, the reference of the phase regions
 REFERENCE = Case(0.0, 0.0)
@@ -55,15 +65,12 @@ def run_case(case: Case, env_kwargs: dict[str, Any], trajectory_dir: str | None 
     from aptrl.training.rundir import git_commit
 
     env = FinRayEnv(**env_kwargs)
-    c = env.config
-    omega, phi = 2 * math.pi * c.motion.frequency, math.radians(case.phi_deg)
-    env.reset(options={"epsilon": case.epsilon0 * math.sin(phi)})
+    env.reset(options={"epsilon": case.offset(env, 0)[0]})
     t0 = time.perf_counter()
     rows = []
     failed = ""
     for i in range(env.n_control):
-        t = (i * env.n + np.arange(1, env.n + 1)) * c.dt  # end times of the numerical steps
-        _, _, _, truncated, info = env.step_prescribed(case.epsilon0 * np.sin(omega * t + phi))
+        _, _, _, truncated, info = env.step_prescribed(case.offset(env, i + 1))
         if info.get("aborted"):
             failed = str(info["aborted"])
             break

@@ -1,0 +1,341 @@
+"""The paper's fin-ray figures, from a run folder (and a baseline folder) alone.
+
+- :func:`control_figure`: the learned control over one test episode (paper figures 5 and 9):
+  actions a_i, root offset epsilon_i and accumulated thrust; thrust per control step and
+  running efficiency against the sinusoidal baseline's best cases.
+- :func:`reward_figure`: GSLF (paper figure 12 a-b): the normalised returns of r_GS, r_LF
+  and the efficiency eta of the test episodes during training, solid where that reward
+  was trained on, dashed where it only evaluates.
+- :func:`trajectory_figure`: the test trajectories in state-action space (paper figure
+  12 c-d): weights of the leading principal components per reward stage and the
+  trajectories projected on the first two, coloured by eta. The paper embeds them with
+  t-SNE; a linear projection keeps the figure reproducible and free of extra packages.
+
+Everything here reads ``eval.csv``, ``episodes/eval_*.npz`` and ``config.json`` of a run
+and ``best.json`` and ``trajectories/`` of a baseline (``aptrl baseline``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aptrl.analysis.runs import Run, load_episodes
+
+#: the baseline's cases that a figure can compare with (keys of its best.json)
+BASELINE_CASES = ("thrust", "efficiency", "unactuated")
+
+
+def _pyplot() -> Any:
+    from aptrl.analysis.figures import _pyplot as pyplot
+
+    return pyplot()
+
+
+def is_finray(run: Run) -> bool:
+    """A run whose test episodes carry the fin ray's thrust, power and offset."""
+    return {"test_thrust_sum", "test_power_sum", "test_epsilon_final"} <= set(run.evals)
+
+
+def episode_files(run: Run) -> list[Path]:
+    return sorted((run.path / "episodes").glob("eval_*.npz"))
+
+
+def read_baseline(path: str | Path) -> dict[str, dict[str, Any]]:
+    """The best cases of a baseline folder with their per-step series: ``{"thrust": {...},
+    "efficiency": {...}, "unactuated": {...}}``, each the best.json entry plus ``series``
+    (``thrust``, ``power``, ``efficiency``, ``epsilon`` per control step) when its
+    trajectory was saved."""
+    from aptrl.baselines.sinusoid import Case
+
+    path = Path(path)
+    best_file = path / "best.json"
+    if not best_file.exists():
+        raise FileNotFoundError(f"{path} is not a baseline folder (no best.json)")
+    best = json.loads(best_file.read_text())
+    out = {}
+    for key in BASELINE_CASES:
+        if key not in best:
+            continue
+        entry = dict(best[key])
+        traj = path / "trajectories" / f"{Case(entry['epsilon0'], entry['phi_deg']).name}.npz"
+        if traj.exists():
+            with np.load(traj) as d:
+                entry["series"] = {k: d[k] for k in ("thrust", "power", "efficiency", "epsilon")}
+                entry["ray"] = d["ray"]
+        out[key] = entry
+    return out
+
+
+def comparison_case(run: Run) -> str:
+    """Which best sinusoid a run is compared with: the most efficient one for efficiency
+    rewards (r_GS, r_LF, GSLF, efficiency increments), the strongest for thrust."""
+    reward = str(run.config.get("reward") or run.config.get("env_kwargs", {}).get("reward", "thrust"))
+    return "thrust" if reward == "thrust" else "efficiency"
+
+
+def pick_episode(run: Run, eval_index: int | None = None, episode: int = 0) -> tuple[dict[str, Any], int]:
+    """Test episode ``episode`` of evaluation ``eval_index`` (default: the last one)."""
+    files = episode_files(run)
+    if not files:
+        raise FileNotFoundError(f"{run.path} has no test episodes (episodes/eval_*.npz)")
+    by_index = {int(f.stem.split("_")[1]): f for f in files}
+    index = max(by_index) if eval_index is None else eval_index
+    if index not in by_index:
+        raise FileNotFoundError(f"{run.path} has no evaluation {index}; it has {sorted(by_index)}")
+    episodes = load_episodes(by_index[index])
+    if not 0 <= episode < len(episodes):
+        raise ValueError(f"evaluation {index} has {len(episodes)} test episodes, not episode {episode}")
+    return episodes[episode], index
+
+
+def _interactions_of(run: Run, index: int) -> int | None:
+    ev = run.evals
+    if "eval_index" in ev:
+        hit = np.flatnonzero(ev["eval_index"] == index)
+        if hit.size:
+            return int(ev["interactions"][hit[0]])
+    return None
+
+
+def control_figure(
+    run: Run,
+    out: Path,
+    baseline: dict[str, dict[str, Any]] | None = None,
+    eval_index: int | None = None,
+    case: str | None = None,
+) -> Path:
+    """Paper figures 5 and 9: one test episode of the learned policy.
+
+    Left: actions a_i (dots, increments of the offset per control step), the offset
+    epsilon_i (line) and the accumulated thrust sum_{j<=i} C_T,j (right axis). Middle:
+    thrust per control step C_T,i; right: running efficiency eta_i = sum C_T / sum C_P;
+    both against the baseline's ``case`` (default: :func:`comparison_case`) and the
+    unactuated ray when a baseline is given.
+    """
+    plt = _pyplot()
+    ep, index = pick_episode(run, eval_index)
+    phys = ep["physics"]
+    steps = np.arange(1, len(ep["rewards"]) + 1)
+    eps = phys["epsilon"]
+    increments = np.diff(np.concatenate([[0.0], eps]))  # a_i = epsilon_i - epsilon_{i-1} (epsilon_0 = 0)
+    case = case or comparison_case(run)
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
+    ax = axes[0]
+    ax.plot(steps, increments, ".", color="C0", label="action a_i = epsilon_i - epsilon_{i-1}")
+    ax.plot(steps, eps, "-", color="C1", label="root offset epsilon_i")
+    ax.set_xlabel("control step i")
+    ax.set_ylabel("offset / increment (epsilon = dx / L)")
+    twin = ax.twinx()
+    twin.plot(steps, phys["thrust_cum"], "-", color="C2", label="accumulated thrust sum C_T")
+    twin.set_ylabel("accumulated thrust sum_j<=i C_T,j", color="C2")
+    handles = ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
+    ax.legend(handles, [str(h.get_label()) for h in handles], fontsize=8, loc="upper left")
+
+    axes[1].plot(steps, phys["thrust"], color="C2", label="RL")
+    axes[2].plot(steps, phys["efficiency"], color="C2", label="RL")
+    if baseline:
+        for key, colour in ((case, "C3"), ("unactuated", "0.5")):
+            entry = baseline.get(key)
+            if entry is None or "series" not in entry:
+                continue
+            s = entry["series"]
+            label = "unactuated" if key == "unactuated" else (
+                f"best {key} sinusoid (eps0 {entry['epsilon0']:.4f}, phi {entry['phi_deg']:.0f})")
+            n = np.arange(1, len(s["thrust"]) + 1)
+            axes[1].plot(n, s["thrust"], color=colour, label=label)
+            axes[2].plot(n, s["efficiency"], color=colour, label=label)
+    axes[1].set_ylabel("thrust per control step C_T,i")
+    axes[2].set_ylabel("running efficiency eta_i")
+    settled = [line.get_ydata()[10:] for line in axes[2].get_lines()]  # past the impulsive start
+    settled = [np.asarray(y, dtype=float) for y in settled if len(y)]
+    settled = [y[np.isfinite(y)] for y in settled]
+    if any(y.size for y in settled):
+        lo = min(float(y.min()) for y in settled if y.size)
+        hi = max(float(y.max()) for y in settled if y.size)
+        pad = 0.1 * max(hi - lo, 1e-3)
+        axes[2].set_ylim(lo - pad, hi + pad)
+    for a in axes:
+        a.grid(alpha=0.3)
+    for a in axes[1:]:
+        a.set_xlabel("control step i")
+        a.legend(fontsize=8)
+    at = _interactions_of(run, index)
+    eta = phys["efficiency"][-1] if len(steps) else math.nan
+    fig.suptitle(f"{run.label}: test episode of evaluation {index}"
+                 + (f" ({at:,} interactions)" if at is not None else "")
+                 + f", sum C_T = {phys['thrust'].sum():.1f}, eta = {eta:.3f}"
+                 + (f", failed: {ep['failed']}" if ep["failed"] else ""))
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def _stage_spans(run: Run) -> list[tuple[str, float]]:
+    """(reward name, first interaction) of each stage of the run's reward schedule."""
+    from aptrl.envs.rewards import RewardSchedule
+
+    cfg = run.config
+    try:
+        stages = RewardSchedule.parse(str(cfg.get("reward") or "thrust"), int(cfg.get("interactions", 0))).stages
+    except ValueError:
+        return []
+    return [(name, float(start)) for name, start in stages]
+
+
+def eval_stages(run: Run) -> dict[int, str]:
+    """The reward stage in force at each evaluation (``eval.csv``'s ``stage``), by index."""
+    ev = run.evals
+    if "stage" not in ev or "eval_index" not in ev:
+        return {}
+    return {int(i): str(s) for i, s in zip(ev["eval_index"], ev["stage"], strict=True)}
+
+
+def _normalise(y: np.ndarray) -> np.ndarray:
+    finite = y[np.isfinite(y)]
+    if finite.size == 0:
+        return y
+    lo, hi = float(finite.min()), float(finite.max())
+    return (y - lo) / (hi - lo) if hi > lo else np.zeros_like(y)
+
+
+def reward_figure(run: Run, out: Path) -> Path:
+    """Paper figure 12 (a-b): returns of r_GS and r_LF and the episode efficiency eta of the
+    test episodes, each min-max normalised over the run; solid where the run trained on
+    that reward, dashed where it only evaluates (eta is never trained on: dotted)."""
+    plt = _pyplot()
+    ev = run.evals
+    order = np.argsort(ev["interactions"], kind="stable")
+    x = ev["interactions"][order]
+    thrust, power = ev["test_thrust_sum"][order], ev["test_power_sum"][order]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        eta = np.where(power != 0, thrust / power, np.nan)
+    curves = {"gs": ("r_GS", "C4"), "lf": ("r_LF", "C1")}
+    spans = _stage_spans(run)
+    stage = np.asarray([str(v) for v in ev["stage"]])[order] if "stage" in ev else np.full(len(x), "")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    ax = axes[0]
+    for name, (label, colour) in curves.items():
+        col = f"test_return_{name}"
+        if col not in ev:
+            continue
+        y = _normalise(ev[col][order])
+        ax.plot(x, y, "--", color=colour, lw=1, alpha=0.7)  # the whole run: evaluation only
+        trained = stage == name
+        if trained.any():
+            ax.plot(np.where(trained, x, np.nan), np.where(trained, y, np.nan), "-", color=colour,
+                    lw=2, marker=".")
+        ax.plot([], [], "-", color=colour, lw=2, label=f"{label} (solid: trained on)")
+    ax.plot(x, _normalise(eta), ":", color="C3", lw=2, marker=".", label="efficiency eta")
+    for name, start in spans[1:]:
+        ax.axvline(start, color="0.4", ls="--", lw=0.8)
+        ax.annotate(f" -> {name}", (start, 0.98), xycoords=("data", "axes fraction"), va="top", fontsize=9)
+    ax.set_xlabel("interactions")
+    ax.set_ylabel("normalised return (min-max over the run)")
+    ax.legend(fontsize=8)
+    axes[1].plot(x, eta, "-", color="C3", marker=".", label="eta = sum C_T / sum C_P")
+    axes[1].set_xlabel("interactions")
+    axes[1].set_ylabel("test-episode efficiency eta")
+    axes[1].legend(fontsize=8)
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.suptitle(f"{run.label}: reward stages {str(run.config.get('reward'))!r}")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def trajectory_matrix(run: Run, episode: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One row per evaluation: its test episode's observations and actions, flattened
+    (the paper's 'state & action space of the testing trajectories'); with the index and
+    the efficiency of each row's evaluation. Failed (diverged) episodes are left out."""
+    rows, index, eta = [], [], []
+    for f in episode_files(run):
+        eps = load_episodes(f)
+        if episode >= len(eps) or eps[episode]["failed"]:
+            continue
+        ep = eps[episode]
+        rows.append(np.concatenate([ep["obs"][:-1].ravel(), ep["actions"].ravel()]))
+        index.append(int(f.stem.split("_")[1]))
+        eta.append(float(ep["physics"]["efficiency"][-1]) if len(ep["rewards"]) else math.nan)
+    if not rows:
+        return np.zeros((0, 0)), np.zeros(0, dtype=int), np.zeros(0)
+    n = max(len(r) for r in rows)
+    keep = [k for k, r in enumerate(rows) if len(r) == n]
+    return (np.stack([rows[k] for k in keep]), np.array([index[k] for k in keep], dtype=int),
+            np.array([eta[k] for k in keep]))
+
+
+def principal_components(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Explained-variance fractions and the projection of the rows of ``x`` on the principal
+    axes. The features are used as they are, centred only: FinRay-v0's observations are
+    dimensionless (u / v, y / L) and its actions lie in [-1, 1], while scaling each feature
+    to unit variance would blow up probes that barely change into noise."""
+    if x.shape[0] < 2:
+        raise ValueError(f"need at least two trajectories for principal components, got {x.shape[0]}")
+    centred = np.asarray(x, dtype=np.float64) - np.asarray(x, dtype=np.float64).mean(axis=0)
+    u, s, _ = np.linalg.svd(centred, full_matrices=False)
+    var = s**2
+    return var / var.sum(), u * s
+
+
+def trajectory_figure(run: Run, out: Path, n_components: int = 45) -> Path:
+    """Paper figure 12 (c-d): weights of the leading principal components of the test
+    trajectories of each reward stage, and all of them projected on the first two."""
+    plt = _pyplot()
+    x, index, eta = trajectory_matrix(run)
+    weights, proj = principal_components(x)
+    stages = eval_stages(run)
+    labels = np.array([stages.get(int(i), "all") for i in index])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
+    for stage in dict.fromkeys(labels):  # in order of appearance
+        mask = labels == stage
+        if mask.sum() >= 2:
+            w, _ = principal_components(x[mask])
+            m = min(n_components, len(w))
+            axes[0].plot(np.arange(1, m + 1), w[:m], marker=".", label=f"{stage} ({int(mask.sum())} trajectories)")
+    axes[0].set_xlabel("principal component")
+    axes[0].set_ylabel("fraction of variance")
+    axes[0].legend(fontsize=8)
+    points = axes[1].scatter(proj[:, 0], proj[:, 1] if proj.shape[1] > 1 else np.zeros(len(proj)),
+                             c=eta, cmap="viridis", s=40, edgecolors="k")
+    for j in range(len(index)):
+        axes[1].annotate(str(index[j]), (proj[j, 0], proj[j, 1] if proj.shape[1] > 1 else 0.0), fontsize=7,
+                         xytext=(3, 3), textcoords="offset points")
+    fig.colorbar(points, ax=axes[1], label="efficiency eta")
+    axes[1].set_xlabel(f"PC 1 ({weights[0]:.0%})")
+    axes[1].set_ylabel(f"PC 2 ({weights[1]:.0%})" if len(weights) > 1 else "PC 2")
+    axes[1].set_title("test trajectories (numbers: evaluation index)", fontsize=10)
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.suptitle(f"{run.label}: test trajectories in state-action space")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def finray_figures(run: Run, baseline: dict[str, dict[str, Any]] | None = None) -> list[Path]:
+    """Every fin-ray figure the run folder has the data for, into its ``figures/``."""
+    written: list[Path] = []
+    if not is_finray(run):
+        return written
+    fig_dir = run.path / "figures"
+    if run.evals.get("interactions") is not None and len(run.evals["interactions"]):
+        if {"test_return_gs", "test_return_lf"} & set(run.evals):
+            written.append(reward_figure(run, fig_dir / "rewards.png"))
+    if episode_files(run):
+        written.append(control_figure(run, fig_dir / "control.png", baseline))
+        if trajectory_matrix(run)[0].shape[0] >= 2:
+            written.append(trajectory_figure(run, fig_dir / "trajectories.png"))
+    return written

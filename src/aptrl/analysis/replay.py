@@ -1,0 +1,217 @@
+"""Re-run a stored test episode of a fin-ray run to see its flow (paper figures 6-7, 10-11).
+
+The evaluator stores each test episode's actions; the environment is deterministic, so
+stepping a fresh ``FinRay-v0`` (made from the run's ``config.json``) with those actions
+reproduces the episode — this module checks that it does, against the stored thrust and
+power — and can then show what the stored numbers cannot: the vorticity field at chosen
+control steps and the ray's shape over the last control steps, beside the same views of
+the baseline's best sinusoid. Nothing of the training (no network, no torch) is needed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aptrl.analysis.finray import BASELINE_CASES, comparison_case, pick_episode
+from aptrl.analysis.runs import Run, load_run
+
+#: the paper's snapshot steps: the 60th, 65th, 70th, 75th and last of 80 control steps
+PAPER_SNAPSHOTS = (60, 65, 70, 75, 80)
+
+
+@dataclass
+class Replay:
+    """What one re-run episode shows: vorticity snapshots and ray shapes per control step."""
+
+    label: str
+    config: Any = None  # the solver's FinRayConfig
+    snapshots: dict[int, Any] = field(default_factory=dict)  # control step -> (FlowFields, ray)
+    shapes: dict[int, np.ndarray] = field(default_factory=dict)  # control step -> ray (n, 2)
+    thrust: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    power: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    failed: str = ""
+
+
+def _drive(env: Any, n_steps: int, step: Callable[[int], tuple[Any, ...]], snapshot_steps: Sequence[int],
+           shape_steps: Sequence[int], label: str) -> Replay:
+    out = Replay(label, env.config)
+    thrust, power = [], []
+    for i in range(1, n_steps + 1):
+        _, _, _, truncated, info = step(i)
+        if info.get("aborted"):
+            out.failed = str(info["aborted"])
+            break
+        thrust.append(info["thrust"])
+        power.append(info["power"])
+        if i in snapshot_steps:
+            out.snapshots[i] = (env.sim.fields(), env.ray_positions())
+        if i in shape_steps:
+            out.shapes[i] = env.ray_positions()
+        if truncated:
+            break
+    out.thrust, out.power = np.array(thrust), np.array(power)
+    return out
+
+
+def make_env(run: Run) -> Any:
+    """A fresh environment exactly as the run's evaluator made it (no simulated step cost)."""
+    from aptrl.training.worker import EnvSpec
+
+    cfg = run.config
+    env = EnvSpec(str(cfg["env"]), dict(cfg.get("env_kwargs", {}))).make(with_cost=False).unwrapped
+    if not hasattr(env, "sim") or not hasattr(env, "step_prescribed"):
+        raise ValueError(f"{run.path}: replay needs a FinRay-v0 run, its env is {cfg['env']!r}")
+    return env
+
+
+def replay_run(
+    run: Run,
+    eval_index: int | None = None,
+    episode: int = 0,
+    snapshot_steps: Sequence[int] = PAPER_SNAPSHOTS,
+    last: int = 20,
+) -> tuple[Replay, dict[str, Any], int, float]:
+    """Re-run test episode ``episode`` of evaluation ``eval_index`` (default: the last).
+    Returns the replay, the stored episode, the evaluation's index and the largest
+    difference of the replayed thrust and power per step from the stored ones, relative to
+    the largest |C_P,i|."""
+    ep, index = pick_episode(run, eval_index, episode)
+    env = make_env(run)
+    actions = ep["actions"]
+    n = len(actions)
+    bad = [s for s in snapshot_steps if not 1 <= s <= n]
+    if bad:
+        raise ValueError(f"snapshot steps {bad} are outside the episode's control steps 1..{n}")
+    env.reset(seed=ep["seed"])
+    replay = _drive(env, n, lambda i: env.step(actions[i - 1]), snapshot_steps,
+                    range(max(1, n - last + 1), n + 1), f"RL (evaluation {index})")
+    stored = ep["physics"]
+    m = min(len(replay.thrust), len(stored["thrust"]))
+    scale = max(float(np.max(np.abs(stored["power"]))) if len(stored["power"]) else 1.0, 1e-12)
+    diff = max(float(np.max(np.abs(replay.thrust[:m] - stored["thrust"][:m]), initial=0.0)),
+               float(np.max(np.abs(replay.power[:m] - stored["power"][:m]), initial=0.0))) / scale
+    if m < len(stored["thrust"]):
+        diff = np.inf  # the replay diverged where the stored episode did not
+    return replay, ep, index, diff
+
+
+def replay_baseline(run: Run, baseline_dir: str | Path, case: str | None = None, n_steps: int | None = None,
+                    snapshot_steps: Sequence[int] = (80,), last: int = 20) -> Replay:
+    """The baseline's best sinusoid (``case``: thrust, efficiency or unactuated; default
+    :func:`comparison_case`) in the run's environment."""
+    from aptrl.analysis.finray import read_baseline
+    from aptrl.baselines.sinusoid import Case
+
+    case = case or comparison_case(run)
+    if case not in BASELINE_CASES:
+        raise ValueError(f"baseline case must be one of {BASELINE_CASES}, got {case!r}")
+    best = read_baseline(baseline_dir)
+    if case not in best:
+        raise ValueError(f"{baseline_dir} has no best {case!r} case")
+    c = Case(best[case]["epsilon0"], best[case]["phi_deg"])
+    env = make_env(run)
+    n = n_steps or env.n_control
+    env.reset(options={"epsilon": float(c.offset(env, 0)[0])})
+    label = f"best {case} sinusoid (eps0 {c.epsilon0:.4f}, phi {c.phi_deg:.0f})"
+    return _drive(env, n, lambda i: env.step_prescribed(c.offset(env, i)), snapshot_steps,
+                  range(max(1, n - last + 1), n + 1), label)
+
+
+def vorticity_figure(replay: Replay, config: Any, out: Path, baseline: Replay | None = None) -> Path:
+    """Paper figures 6 and 10: vorticity at the snapshot steps, with the baseline's last
+    step as the final panel; one colour range for all panels."""
+    from aptrl.analysis.figures import _pyplot
+    from aptrl.solvers.fsi.plotting import WINDOW, draw_vorticity, vorticity_limit
+
+    plt = _pyplot()
+    panels = [(f"{replay.label}, control step {i}", *replay.snapshots[i]) for i in sorted(replay.snapshots)]
+    if baseline is not None:
+        panels += [(f"{baseline.label}, control step {i}", *baseline.snapshots[i]) for i in sorted(baseline.snapshots)]
+    if not panels:
+        raise ValueError("no snapshots to draw")
+    limit = max(vorticity_limit(f, config) for _, f, _ in panels)
+    cols = 3 if len(panels) > 4 else len(panels)
+    rows = -(-len(panels) // cols)
+    aspect = (WINDOW[3] - WINDOW[2]) / (WINDOW[1] - WINDOW[0])
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 5.2 * aspect * rows + 0.8), squeeze=False)
+    image = None
+    for ax, (title, fields, ray) in zip(axes.flat, panels, strict=False):
+        image = draw_vorticity(ax, fields, ray, config, limit)
+        ax.set_title(title, fontsize=9)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    fig.colorbar(image, ax=axes, label="vorticity (1/s)", shrink=0.7)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def shapes_figure(replay: Replay, config: Any, out: Path, baseline: Replay | None = None) -> Path:
+    """Paper figures 7 and 11: the ray at the end of each of the last control steps,
+    darker for later steps; the baseline beside it."""
+    from aptrl.analysis.figures import _pyplot
+
+    plt = _pyplot()
+    sets = [replay] + ([baseline] if baseline is not None else [])
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.5), squeeze=False, sharey=True)
+    L = config.length
+    x0, y0 = config.motion.root
+    cmap = plt.get_cmap("Blues")
+    for ax, r in zip(axes.flat, sets, strict=True):
+        steps = sorted(r.shapes)
+        for k, i in enumerate(steps):
+            ray = r.shapes[i]
+            shade = 0.3 + 0.7 * (k + 1) / len(steps)
+            ax.plot((ray[:, 0] - x0) / L, (ray[:, 1] - y0) / L, color=cmap(shade), lw=1.5)
+            ax.plot((ray[0, 0] - x0) / L, (ray[0, 1] - y0) / L, "o", color=cmap(shade), ms=3)
+        ax.set_title(f"{r.label}\ncontrol steps {steps[0]}-{steps[-1]}" if steps else r.label, fontsize=9)
+        ax.set_xlabel("x / L")
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("y / L")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def replay_figures(
+    path: str | Path,
+    eval_index: int | None = None,
+    episode: int = 0,
+    baseline_dir: str | Path | None = None,
+    case: str | None = None,
+    snapshot_steps: Sequence[int] = PAPER_SNAPSHOTS,
+    last: int = 20,
+    tolerance: float = 1e-6,
+) -> tuple[list[Path], float]:
+    """Re-run a test episode (and the baseline's best sinusoid when a baseline folder is
+    given) and write ``figures/vorticity_evalNNNNN.png`` and ``figures/shapes_evalNNNNN.png``.
+    Returns the figures and the replay's difference from the stored episode; a difference
+    above ``tolerance`` (a run made with another solver revision) raises."""
+    run = load_run(path)
+    replay, ep, index, diff = replay_run(run, eval_index, episode, snapshot_steps, last)
+    if not diff <= tolerance:
+        commit = run.meta.get("git_commit", "?")
+        raise RuntimeError(
+            f"the replay does not reproduce the stored episode (largest difference {diff:.3g} of max |C_P,i|,"
+            f" tolerance {tolerance:g}): the run was made by commit {commit}, whose solver differs from this one")
+    base = None
+    if baseline_dir is not None:
+        n = len(ep["actions"])
+        last_snapshot = (max(snapshot_steps),) if snapshot_steps else ()
+        base = replay_baseline(run, baseline_dir, case, n, last_snapshot, last)
+    config = replay.config
+    fig_dir = run.path / "figures"
+    written = []
+    if replay.snapshots:
+        written.append(vorticity_figure(replay, config, fig_dir / f"vorticity_eval{index:05d}.png", base))
+    written.append(shapes_figure(replay, config, fig_dir / f"shapes_eval{index:05d}.png", base))
+    return written, diff
