@@ -303,6 +303,9 @@ def trajectory_figure(run: Run, out: Path, n_components: int = 45) -> Path:
             w, _ = principal_components(x[mask])
             m = min(n_components, len(w))
             axes[0].plot(np.arange(1, m + 1), w[:m], marker=".", label=f"{stage} ({int(mask.sum())} trajectories)")
+    from matplotlib.ticker import MaxNLocator
+
+    axes[0].xaxis.set_major_locator(MaxNLocator(integer=True))
     axes[0].set_xlabel("principal component")
     axes[0].set_ylabel("fraction of variance")
     axes[0].legend(fontsize=8)
