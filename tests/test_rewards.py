@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
 
 import numpy as np
@@ -82,10 +83,14 @@ def test_gslf_stage_switch_relabels_the_buffer(tmp_path):
     # after the switch, every stored transition, old and new, carries r_LF = F - P
     assert np.allclose(stored["reward"], phys["thrust"] - phys["power"], atol=1e-6)
     run = Path(trainer.run_dir.path)
-    assert "reward stage 1: lf from 300 interactions" in (run / "events.log").read_text()
+    log = (run / "events.log").read_text()
+    switch = re.search(r"reward stage 1: lf from 300 interactions \((\d+) updates\)", log)
+    assert switch, log
     with open(run / "eval.csv", newline="") as f:
         evals = list(csv.DictReader(f))
     assert {r["stage"] for r in evals} == {"thrust", "lf"}
+    for r in evals:  # an evaluation is of the reward its weights were trained on
+        assert r["stage"] == ("lf" if int(r["updates"]) > int(switch.group(1)) else "thrust"), r
     for r in evals:  # the trained-on return, and every stage's return, plus the true objectives
         assert float(r["test_return"]) == pytest.approx(float(r[f"test_return_{r['stage']}"]))
         assert float(r["test_return_min"]) <= float(r["test_return"]) <= float(r["test_return_max"])
@@ -112,3 +117,33 @@ def test_eval_summary_min_max_follow_the_stage_in_force():
     assert (plain["test_return"], plain["test_return_min"], plain["test_return_max"]) == (7.5, -5.0, 20.0)
     with pytest.raises(ValueError, match="primary reward 'gs'"):
         summarize(eps, keys, ("thrust",), None, primary="gs")
+
+
+def test_resume_with_a_new_budget_keeps_the_gslf_switch(tmp_path):
+    """gslf switches at half the planned budget; resuming to a larger one must not move the
+    switch behind the relabelled buffer (back to r_GS for new transitions)."""
+    from aptrl.training.trainer import resume
+
+    out = tmp_path / "r"
+    cfg = from_dict(
+        TrainConfig,
+        {
+            "env": "aptrl/ToyPropulsor-v0",
+            "strategy": "st",
+            "interactions": 200,
+            "reward": "gslf",
+            "out": str(out),
+            "progress": False,
+            "agent": {"hidden": (16, 16), "batch_size": 16},
+            "schedule": {"learning_starts": 50, "random_steps": 50},
+            "eval": {"every": 0},
+        },
+    )
+    Trainer(cfg).run()
+    result = resume(out, interactions=600)  # half of it, 300, is past the 200 done
+    assert result.interactions == 600
+    log = (out / "events.log").read_text()
+    assert log.count("reward stage 1: lf from 100 interactions") == 1 and "reward stage 0" not in log
+    with open(out / "metrics.csv", newline="") as f:
+        stages = [r["stage"] for r in csv.DictReader(f) if int(r["interactions"]) > 100]
+    assert stages and set(stages) == {"lf"}

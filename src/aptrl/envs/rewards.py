@@ -130,6 +130,10 @@ class RewardSchedule:
             raise ValueError(f"reward: stage starts must begin at 0 and increase, got {spec!r}")
         return RewardSchedule(tuple(stages))
 
+    def spec(self) -> str:
+        """The schedule as ``parse`` reads it, with absolute starts (``gs:0,lf:40000``)."""
+        return ",".join(f"{name}:{start}" for name, start in self.stages)
+
     def stage(self, interactions: int) -> int:
         """Index of the stage in force after ``interactions`` inserted transitions."""
         idx = 0

@@ -136,6 +136,7 @@ class Trainer:
         self._restarts = 0
         self._faults_logged = 0
         self.latest_test_return = math.nan
+        self._trained_stage: str | None = None  # the reward of the latest gradient update
         self._eval_index = 0
         self._next_eval = cfg.eval.every if cfg.eval.every > 0 else math.inf
         self._next_checkpoint = cfg.checkpoint_interval
@@ -201,8 +202,8 @@ class Trainer:
         self.stage = stage
         self.buffer.relabel(self._reward_fns[self._stage_name()])
         self._log(
-            f"reward stage {stage}: {self._stage_name()} from {self.interactions} interactions; "
-            f"{self.buffer.size} stored transitions relabelled"
+            f"reward stage {stage}: {self._stage_name()} from {self.interactions} interactions "
+            f"({self.agent.updates} updates); {self.buffer.size} stored transitions relabelled"
         )
 
     # ------------------------------------------------------------------ components
@@ -261,6 +262,7 @@ class Trainer:
         for _ in range(n):
             batch = self.buffer.sample(self.batch_size, self.agent.device)
             self._last_agent_metrics = self.agent.update(batch)
+            self._trained_stage = self._stage_name()
             self._updates_since_publish += 1
             if self.cfg.strategy == "apt" and self._updates_since_publish >= self.cfg.schedule.publish_every:
                 self._publish()
@@ -312,7 +314,9 @@ class Trainer:
                 wall_time=time.perf_counter() - self.t_start,
                 version=self.agent.updates,
                 weights=self.agent.actor_flat_weights(),
-                stage=self._stage_name(),
+                # the reward these weights were trained on: an evaluation right at a stage
+                # switch tests a policy that has not had an update under the new reward
+                stage=self._trained_stage or self._stage_name(),
             )
         )
         self._eval_index += 1
@@ -570,6 +574,10 @@ def resume(run_dir: str | Path, interactions: int | None = None, time_limit: flo
     values.pop("env_info", None)
     values["out"] = str(run_dir)
     if interactions is not None:
+        if str(values.get("reward", "")).strip() == "gslf":
+            # gslf switches at half the budget: keep the switch of the run as it was planned
+            # (the buffer was relabelled there), not half of the new budget
+            values["reward"] = RewardSchedule.parse("gslf", int(values["interactions"])).spec()
         values["interactions"] = interactions
     if time_limit is not None:
         values["time_limit"] = time_limit
