@@ -47,21 +47,39 @@ def finray_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def baseline_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("baseline")
-    grid_search(out, FAST, epsilon0=(0.001, 0.003), phi_deg=(0.0, 90.0), progress=False)
+    grid_search(out, FAST, epsilon0=(0.001, 0.003), phi_deg=(0.0, 90.0, 270.0), progress=False)
     return out
 
 
-def test_baseline_best_cases_with_their_series(baseline_dir):
+def test_baseline_best_cases_with_their_series(baseline_dir, tmp_path):
     best = fa.read_baseline(baseline_dir)
-    assert set(best) == {"thrust", "efficiency", "unactuated"}
-    for entry in best.values():
-        s = entry["series"]
+    assert set(best.cases) == {"thrust", "efficiency", "unactuated"} and best.env_kwargs == FAST
+    for key, entry in best.cases.items():
+        s = best.case(key)["series"]
         assert len(s["thrust"]) == 4 and np.isclose(s["thrust"].sum(), entry["total_thrust"])
+    thrust, eff = best.case("thrust"), best.case("efficiency")
+    assert (thrust["epsilon0"], thrust["phi_deg"]) != (eff["epsilon0"], eff["phi_deg"])  # the test tells them apart
     with pytest.raises(FileNotFoundError, match="not a baseline folder"):
         fa.read_baseline(baseline_dir / "cases")
+    bare = tmp_path / "bare"
+    shutil.copytree(baseline_dir, bare, ignore=shutil.ignore_patterns("trajectories"))
+    with pytest.raises(FileNotFoundError, match="has no trajectory"):
+        fa.read_baseline(bare).case("efficiency")
 
 
-def test_finray_report_figures(finray_run, baseline_dir, tmp_path):
+def _figure_of(monkeypatch, draw):
+    """Run ``draw`` and return the matplotlib figure it saved."""
+    import matplotlib.figure
+
+    saved = []
+    original = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
+                        lambda self, *a, **k: (saved.append(self), original(self, *a, **k))[1])
+    draw()
+    return saved[-1]
+
+
+def test_finray_report_figures(finray_run, baseline_dir, tmp_path, monkeypatch):
     from aptrl.cli import main
 
     copy = tmp_path / "copied"  # the figures come from the folder alone
@@ -71,22 +89,74 @@ def test_finray_report_figures(finray_run, baseline_dir, tmp_path):
         assert (copy / "figures" / f"{name}.png").stat().st_size > 10_000, name
     run = load_run(copy)
     assert fa.is_finray(run) and fa.comparison_case(run) == "efficiency"
-    assert fa.eval_stages(run)[0] == "gs" and fa.eval_stages(run)[max(fa.eval_stages(run))] == "lf"
+    stages = fa.eval_stages(run)
+    assert stages[min(stages)] == "gs" and stages[max(stages)] == "lf"
+
+    # the control figure: the stored episode against the most efficient sinusoid and the unactuated ray
+    best = fa.read_baseline(baseline_dir)
+    fig = _figure_of(monkeypatch, lambda: fa.control_figure(run, tmp_path / "c.png", best))
+    ep, _ = fa.pick_episode(run)
+    lines = {str(line.get_label()): line for line in fig.axes[1].get_lines()}
+    eff = best.case("efficiency")
+    assert np.allclose(lines["RL"].get_ydata(), ep["physics"]["thrust"])
+    assert np.allclose(lines[f"best efficiency sinusoid (eps0 {eff['epsilon0']:.4f}, phi {eff['phi_deg']:.0f})"]
+                       .get_ydata(), eff["series"]["thrust"])
+    assert np.allclose(lines["unactuated"].get_ydata(), best.case("unactuated")["series"]["thrust"])
+    assert np.allclose(fig.axes[0].get_lines()[1].get_ydata(), ep["physics"]["epsilon"])
+
+    # a baseline of another setup is refused, naming what differs
+    other = tmp_path / "other_baseline"
+    shutil.copytree(baseline_dir, other)
+    meta = json.loads((other / "config.json").read_text())
+    meta["config"]["env_kwargs"] = {**FAST, "cycles": 0.04}
+    (other / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="differing: cycles"):
+        fa.control_figure(run, tmp_path / "c.png", fa.read_baseline(other))
+    assert main(["report", str(copy), "--baseline", str(other)]) == 2
+
+
+def test_half_written_episode_files_are_ignored(finray_run, tmp_path):
+    copy = tmp_path / "live"
+    shutil.copytree(finray_run, copy)
+    last = max(fa.episode_files(load_run(copy)))
+    (copy / "episodes" / f"eval_{last + 1:05d}.npz.tmp.npz").write_bytes(b"partial")
+    run = load_run(copy)
+    assert max(fa.episode_files(run)) == last and fa.pick_episode(run)[1] == last
+
+
+def test_failed_evaluations_are_left_out_of_the_stage_figures(finray_run, tmp_path, monkeypatch):
+    copy = tmp_path / "failed"
+    shutil.copytree(finray_run, copy)
+    text = (copy / "eval.csv").read_text().splitlines()
+    header = text[0].split(",")
+    col = header.index("test_failed")
+    row = text[1].split(",")
+    row[col] = "1"
+    (copy / "eval.csv").write_text("\n".join([text[0], ",".join(row), *text[2:]]) + "\n")
+    run = load_run(copy)
+    fig = _figure_of(monkeypatch, lambda: fa.reward_figure(run, tmp_path / "r.png"))
+    eta_line = next(line for line in fig.axes[1].get_lines() if str(line.get_label()).startswith("eta"))
+    assert np.isnan(eta_line.get_ydata()[0]) and np.all(np.isfinite(eta_line.get_ydata()[1:]))
+    assert any(str(line.get_label()) == "test episode diverged" for line in fig.axes[0].get_lines())
 
 
 def test_trajectories_and_their_principal_components(finray_run):
     run = load_run(finray_run)
     x, index, eta = fa.trajectory_matrix(run)
-    n_evals = len(run.evals["interactions"])
-    assert x.shape == (n_evals, 4 * 112 + 4 * 1) and list(index) == list(range(n_evals))
+    assert x.shape == (len(index), 4 * 112 + 4 * 1) and len(index) >= 3
+    assert list(index) == sorted(int(i) for i in run.evals["eval_index"])
     assert np.all(np.isfinite(eta))
     weights, proj = fa.principal_components(x)
+    # k trajectories span k - 1 directions; the weights are fractions, largest first
+    assert len(weights) == len(index) - 1 and proj.shape == (len(index), len(index) - 1)
     assert np.isclose(weights.sum(), 1.0) and np.all(np.diff(weights) <= 1e-12)
     # a rotation: the projection keeps the distances between trajectories
     x64 = x.astype(np.float64)
     assert np.isclose(np.linalg.norm(proj[0] - proj[1]), np.linalg.norm(x64[0] - x64[1]))
     with pytest.raises(ValueError, match="at least two"):
         fa.principal_components(x[:1])
+    with pytest.raises(ValueError, match="all the same"):
+        fa.principal_components(np.stack([x[0], x[0]]))
 
 
 def test_pick_episode_names_what_is_missing(finray_run, tmp_path):
@@ -101,15 +171,24 @@ def test_pick_episode_names_what_is_missing(finray_run, tmp_path):
         fa.pick_episode(load_run(bare), None)
 
 
-def test_replay_reproduces_the_stored_episode(finray_run, baseline_dir):
-    run = load_run(finray_run)
-    replay, ep, index, diff = replay_run(run, snapshot_steps=(2, 4), last=3)
-    assert diff < 1e-9  # deterministic: the same thrust and power, step by step
-    assert index == max(fa.eval_stages(run)) and sorted(replay.snapshots) == [2, 4]
+def test_replay_reproduces_the_stored_episode(finray_run, baseline_dir, tmp_path):
+    from aptrl.analysis.replay import replay_baseline
+
+    copy = tmp_path / "replayed"  # figures go into the copy, not the shared fixture
+    shutil.copytree(finray_run, copy)
+    run = load_run(copy)
+    replay, ep, index = replay_run(run, snapshot_steps=(2, 4), last=3)
+    assert replay.difference < 1e-9 and not replay.failed  # deterministic: the same thrust and power
+    assert index == max(fa.episode_files(run)) and sorted(replay.snapshots) == [2, 4]
     assert sorted(replay.shapes) == [2, 3, 4]
     assert np.allclose(replay.thrust, ep["physics"]["thrust"])
 
-    written, _ = replay_figures(finray_run, baseline_dir=baseline_dir, snapshot_steps=(2, 4), last=3)
+    base = replay_baseline(run, baseline_dir, last=3)  # the best efficiency sinusoid, as stored
+    eff = fa.read_baseline(baseline_dir).case("efficiency")
+    assert base.difference < 1e-9 and np.allclose(base.power, eff["series"]["power"])
+    assert sorted(base.snapshots) == [4] and sorted(base.shapes) == [2, 3, 4]
+
+    written, _ = replay_figures(copy, baseline_dir=baseline_dir, snapshot_steps=(2, 4), last=3)
     names = sorted(p.name for p in written)
     assert names == [f"shapes_eval{index:05d}.png", f"vorticity_eval{index:05d}.png"]
     assert all(p.stat().st_size > 10_000 for p in written)
@@ -121,15 +200,40 @@ def test_replay_refuses_an_episode_it_does_not_reproduce(finray_run, tmp_path):
 
     copy = tmp_path / "doctored"
     shutil.copytree(finray_run, copy)
-    path = sorted((copy / "episodes").glob("eval_*.npz"))[-1]
+    path = fa.episode_files(load_run(copy))[max(fa.episode_files(load_run(copy)))]
     with np.load(path) as f:
         arrays = {k: f[k] for k in f.files}
-    arrays["ep0_physics"] = arrays["ep0_physics"] * 1.01
+    physics = arrays["ep0_physics"].copy()
+    physics[2:] *= 1.01  # from control step 3 on
+    arrays["ep0_physics"] = physics
     np.savez_compressed(path, **arrays)
-    with pytest.raises(RuntimeError, match="does not reproduce"):
+    with pytest.raises(RuntimeError, match="does not reproduce.*from control step 3"):
         replay_figures(copy, snapshot_steps=(4,))
+    assert replay_figures(copy, snapshot_steps=(4,), tolerance=0.1)[1] < 0.1  # a looser tolerance takes it
     assert main(["replay", str(copy), "--snapshots", "4"]) == 2
     assert main(["replay", str(finray_run), "--snapshots", "9"]) == 2  # outside the 4-step episode
+    with pytest.raises(SystemExit) as bad:
+        main(["replay", str(finray_run), "--tolerance", "-1"])
+    assert bad.value.code == 2
+
+
+def test_replay_names_a_stored_episode_that_diverged(finray_run, tmp_path):
+    copy = tmp_path / "diverged"
+    shutil.copytree(finray_run, copy)
+    files = fa.episode_files(load_run(copy))
+    path = files[max(files)]
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    for key in ("actions", "rewards", "physics"):
+        arrays[f"ep0_{key}"] = arrays[f"ep0_{key}"][:2]
+    arrays["ep0_obs"] = arrays["ep0_obs"][:3]
+    arrays["ep0_failed"] = np.array("SimulationDiverged: cfl")
+    np.savez_compressed(path, **arrays)
+    with pytest.raises(ValueError, match=r"outside the episode's control steps 1..2 \(the stored episode diverged: "
+                                         r"SimulationDiverged: cfl\)"):
+        replay_figures(copy, snapshot_steps=(4,))
+    # and the trajectory figures leave it out
+    assert max(files) not in fa.trajectory_matrix(load_run(copy))[1]
 
 
 def test_replay_rejects_runs_of_other_envs(tmp_path):
@@ -154,3 +258,17 @@ def test_vorticity_snapshot_of_a_simulation(tmp_path):
         sim.step(0.001)
     plot_vorticity(sim, str(tmp_path / "w.png"))
     assert (tmp_path / "w.png").stat().st_size > 10_000
+
+
+def test_sinusoid_offsets_at_the_numerical_steps():
+    """Case.offset: epsilon0 sin(2 pi f t + phi) at the end of each numerical step of control step i."""
+    import math
+
+    from aptrl.baselines.sinusoid import Case
+    from aptrl.envs.finray import FinRayEnv
+
+    env = FinRayEnv(**FAST)
+    c = Case(0.002, 45.0)
+    omega, dt, n = 2 * math.pi * env.config.motion.frequency, env.config.dt, env.n
+    assert np.allclose(c.offset(env, 0), [0.002 * math.sin(math.radians(45))])
+    assert np.allclose(c.offset(env, 2), 0.002 * np.sin(omega * (n + np.arange(1, n + 1)) * dt + math.radians(45)))

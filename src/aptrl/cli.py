@@ -174,7 +174,7 @@ def cmd_report(argv: list[str]) -> int:
     try:
         for path in report(args.runs, Path(args.out) if args.out else None, args.baseline):
             print(path)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:
         print(f"aptrl report: error: {exc}", file=sys.stderr)
         return 2
     return 0
@@ -199,6 +199,9 @@ def cmd_replay(argv: list[str]) -> int:
     p.add_argument("--snapshots", default=",".join(map(str, PAPER_SNAPSHOTS)),
                    help="control steps of the vorticity panels (default: the paper's 60,65,70,75,80)")
     p.add_argument("--last", type=int, default=20, help="ray shapes of the last N control steps (default 20)")
+    p.add_argument("--tolerance", type=float, default=1e-6,
+                   help="largest accepted difference of the replayed thrust and power from the stored ones, "
+                   "relative to max |C_P,i| (default 1e-6; raise it for a run made on another machine)")
     args = p.parse_args(argv)
     try:
         snapshots = [int(s) for s in args.snapshots.split(",") if s.strip()]
@@ -206,9 +209,11 @@ def cmd_replay(argv: list[str]) -> int:
         p.error(f"--snapshots takes comma-separated control steps, got {args.snapshots!r}")
     if args.last < 1:
         p.error(f"--last must be >= 1, got {args.last}")
+    if not args.tolerance >= 0:
+        p.error(f"--tolerance must be >= 0, got {args.tolerance}")
     try:
         written, diff = replay_figures(args.run, args.eval, args.episode, args.baseline, args.case, snapshots,
-                                       args.last)
+                                       args.last, args.tolerance)
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         print(f"aptrl replay: error: {exc}", file=sys.stderr)
         return 2

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,18 +40,49 @@ def _pyplot() -> Any:
 
 def is_finray(run: Run) -> bool:
     """A run whose test episodes carry the fin ray's thrust, power and offset."""
-    return {"test_thrust_sum", "test_power_sum", "test_epsilon_final"} <= set(run.evals)
+    return {"test_thrust_sum", "test_power_sum", "test_efficiency_final", "test_epsilon_final"} <= set(run.evals)
 
 
-def episode_files(run: Run) -> list[Path]:
-    return sorted((run.path / "episodes").glob("eval_*.npz"))
+_EPISODE_FILE = re.compile(r"eval_(\d+)\.npz")
 
 
-def read_baseline(path: str | Path) -> dict[str, dict[str, Any]]:
-    """The best cases of a baseline folder with their per-step series: ``{"thrust": {...},
-    "efficiency": {...}, "unactuated": {...}}``, each the best.json entry plus ``series``
-    (``thrust``, ``power``, ``efficiency``, ``epsilon`` per control step) when its
-    trajectory was saved."""
+def episode_files(run: Run) -> dict[int, Path]:
+    """The evaluations' episode files by index (``episodes/eval_NNNNN.npz``; the evaluator's
+    half-written ``*.tmp.npz`` are not among them)."""
+    found = {}
+    for f in (run.path / "episodes").glob("eval_*.npz"):
+        m = _EPISODE_FILE.fullmatch(f.name)
+        if m:
+            found[int(m.group(1))] = f
+    return dict(sorted(found.items()))
+
+
+@dataclass
+class Baseline:
+    """A baseline folder's best cases (``thrust``, ``efficiency``, ``unactuated``: the
+    best.json entries, each with ``series`` — ``thrust``, ``power``, ``efficiency``,
+    ``epsilon`` per control step — from its trajectory), and how it was made."""
+
+    path: Path
+    cases: dict[str, dict[str, Any]]
+    env_kwargs: dict[str, Any]
+    git_commit: str
+
+    def case(self, key: str) -> dict[str, Any]:
+        if key not in self.cases:
+            raise ValueError(f"{self.path} has no best {key!r} case (it has {sorted(self.cases)})")
+        entry = self.cases[key]
+        if "series" not in entry:
+            raise FileNotFoundError(f"{self.path}: the best {key!r} case has no trajectory ({entry['trajectory']})")
+        return entry
+
+
+#: env arguments that change the reward, not the flow: a baseline serves runs of any reward
+_REWARD_KWARGS = ("reward", "reward_constants")
+
+
+def read_baseline(path: str | Path) -> Baseline:
+    """A baseline folder (``aptrl baseline``): its best cases with their per-step series."""
     from aptrl.baselines.sinusoid import Case
 
     path = Path(path)
@@ -57,18 +90,35 @@ def read_baseline(path: str | Path) -> dict[str, dict[str, Any]]:
     if not best_file.exists():
         raise FileNotFoundError(f"{path} is not a baseline folder (no best.json)")
     best = json.loads(best_file.read_text())
-    out = {}
+    meta_file = path / "config.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
+    cases = {}
     for key in BASELINE_CASES:
         if key not in best:
             continue
         entry = dict(best[key])
         traj = path / "trajectories" / f"{Case(entry['epsilon0'], entry['phi_deg']).name}.npz"
+        entry["trajectory"] = str(traj)
         if traj.exists():
             with np.load(traj) as d:
                 entry["series"] = {k: d[k] for k in ("thrust", "power", "efficiency", "epsilon")}
                 entry["ray"] = d["ray"]
-        out[key] = entry
-    return out
+        cases[key] = entry
+    return Baseline(path, cases, dict(meta.get("config", {}).get("env_kwargs", {})), str(meta.get("git_commit", "?")))
+
+
+def check_baseline(run: Run, baseline: Baseline) -> None:
+    """Refuse a baseline made in another environment setup than the run's (other episode
+    length, grid, start, ...; the reward arguments may differ). Equal arguments made by
+    different commits can still mean different solver defaults: ``aptrl replay --baseline``
+    re-runs the compared case and checks it against the stored series."""
+    mine = {k: v for k, v in run.config.get("env_kwargs", {}).items() if k not in _REWARD_KWARGS}
+    theirs = {k: v for k, v in baseline.env_kwargs.items() if k not in _REWARD_KWARGS}
+    if mine != theirs:
+        keys = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        raise ValueError(
+            f"the baseline {baseline.path} was made with other env arguments than the run {run.path} "
+            f"(differing: {', '.join(keys)}; baseline {theirs}, run {mine})")
 
 
 def comparison_case(run: Run) -> str:
@@ -80,10 +130,9 @@ def comparison_case(run: Run) -> str:
 
 def pick_episode(run: Run, eval_index: int | None = None, episode: int = 0) -> tuple[dict[str, Any], int]:
     """Test episode ``episode`` of evaluation ``eval_index`` (default: the last one)."""
-    files = episode_files(run)
-    if not files:
+    by_index = episode_files(run)
+    if not by_index:
         raise FileNotFoundError(f"{run.path} has no test episodes (episodes/eval_*.npz)")
-    by_index = {int(f.stem.split("_")[1]): f for f in files}
     index = max(by_index) if eval_index is None else eval_index
     if index not in by_index:
         raise FileNotFoundError(f"{run.path} has no evaluation {index}; it has {sorted(by_index)}")
@@ -105,7 +154,7 @@ def _interactions_of(run: Run, index: int) -> int | None:
 def control_figure(
     run: Run,
     out: Path,
-    baseline: dict[str, dict[str, Any]] | None = None,
+    baseline: Baseline | None = None,
     eval_index: int | None = None,
     case: str | None = None,
 ) -> Path:
@@ -139,11 +188,10 @@ def control_figure(
 
     axes[1].plot(steps, phys["thrust"], color="C2", label="RL")
     axes[2].plot(steps, phys["efficiency"], color="C2", label="RL")
-    if baseline:
+    if baseline is not None:
+        check_baseline(run, baseline)
         for key, colour in ((case, "C3"), ("unactuated", "0.5")):
-            entry = baseline.get(key)
-            if entry is None or "series" not in entry:
-                continue
+            entry = baseline.case(key)  # names a missing case or trajectory
             s = entry["series"]
             label = "unactuated" if key == "unactuated" else (
                 f"best {key} sinusoid (eps0 {entry['epsilon0']:.4f}, phi {entry['phi_deg']:.0f})")
@@ -207,16 +255,17 @@ def _normalise(y: np.ndarray) -> np.ndarray:
 
 
 def reward_figure(run: Run, out: Path) -> Path:
-    """Paper figure 12 (a-b): returns of r_GS and r_LF and the episode efficiency eta of the
-    test episodes, each min-max normalised over the run; solid where the run trained on
-    that reward, dashed where it only evaluates (eta is never trained on: dotted)."""
+    """Paper figure 12a (12b for a run trained on r_LF alone): returns of r_GS and r_LF and
+    the efficiency eta of the test episodes, each min-max normalised over the run; solid
+    where the run trained on that reward, dashed where it only evaluates (eta is never
+    trained on: dotted). The right panel (eta itself) is not in the paper. Evaluations
+    whose test episode diverged are left out and marked."""
     plt = _pyplot()
     ev = run.evals
     order = np.argsort(ev["interactions"], kind="stable")
     x = ev["interactions"][order]
-    thrust, power = ev["test_thrust_sum"][order], ev["test_power_sum"][order]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        eta = np.where(power != 0, thrust / power, np.nan)
+    failed = (ev["test_failed"][order] > 0) if "test_failed" in ev else np.zeros(len(x), dtype=bool)
+    eta = np.where(failed, np.nan, ev["test_efficiency_final"][order])  # mean over the test episodes
     curves = {"gs": ("r_GS", "C4"), "lf": ("r_LF", "C1")}
     spans = _stage_spans(run)
     stage = np.asarray([str(v) for v in ev["stage"]])[order] if "stage" in ev else np.full(len(x), "")
@@ -226,7 +275,7 @@ def reward_figure(run: Run, out: Path) -> Path:
         col = f"test_return_{name}"
         if col not in ev:
             continue
-        y = _normalise(ev[col][order])
+        y = _normalise(np.where(failed, np.nan, ev[col][order]))
         ax.plot(x, y, "--", color=colour, lw=1, alpha=0.7)  # the whole run: evaluation only
         trained = stage == name
         if trained.any():
@@ -234,13 +283,16 @@ def reward_figure(run: Run, out: Path) -> Path:
                     lw=2, marker=".")
         ax.plot([], [], "-", color=colour, lw=2, label=f"{label} (solid: trained on)")
     ax.plot(x, _normalise(eta), ":", color="C3", lw=2, marker=".", label="efficiency eta")
+    for k, xf in enumerate(x[failed]):
+        for a in axes:
+            a.axvline(xf, color="C3", ls=":", lw=1, label="test episode diverged" if k == 0 else None)
     for name, start in spans[1:]:
         ax.axvline(start, color="0.4", ls="--", lw=0.8)
         ax.annotate(f" -> {name}", (start, 0.98), xycoords=("data", "axes fraction"), va="top", fontsize=9)
     ax.set_xlabel("interactions")
     ax.set_ylabel("normalised return (min-max over the run)")
     ax.legend(fontsize=8)
-    axes[1].plot(x, eta, "-", color="C3", marker=".", label="eta = sum C_T / sum C_P")
+    axes[1].plot(x, eta, "-", color="C3", marker=".", label="eta = sum C_T / sum C_P (mean over test episodes)")
     axes[1].set_xlabel("interactions")
     axes[1].set_ylabel("test-episode efficiency eta")
     axes[1].legend(fontsize=8)
@@ -259,13 +311,13 @@ def trajectory_matrix(run: Run, episode: int = 0) -> tuple[np.ndarray, np.ndarra
     (the paper's 'state & action space of the testing trajectories'); with the index and
     the efficiency of each row's evaluation. Failed (diverged) episodes are left out."""
     rows, index, eta = [], [], []
-    for f in episode_files(run):
+    for i, f in episode_files(run).items():
         eps = load_episodes(f)
         if episode >= len(eps) or eps[episode]["failed"]:
             continue
         ep = eps[episode]
         rows.append(np.concatenate([ep["obs"][:-1].ravel(), ep["actions"].ravel()]))
-        index.append(int(f.stem.split("_")[1]))
+        index.append(i)
         eta.append(float(ep["physics"]["efficiency"][-1]) if len(ep["rewards"]) else math.nan)
     if not rows:
         return np.zeros((0, 0)), np.zeros(0, dtype=int), np.zeros(0)
@@ -284,31 +336,44 @@ def principal_components(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"need at least two trajectories for principal components, got {x.shape[0]}")
     centred = np.asarray(x, dtype=np.float64) - np.asarray(x, dtype=np.float64).mean(axis=0)
     u, s, _ = np.linalg.svd(centred, full_matrices=False)
-    var = s**2
-    return var / var.sum(), u * s
+    k = x.shape[0] - 1  # centred, k + 1 trajectories span at most k directions
+    var = s[:k] ** 2
+    if not var.sum() > 0:
+        raise ValueError("the trajectories are all the same: no principal components")
+    return var / var.sum(), (u * s)[:, :k]
 
 
 def trajectory_figure(run: Run, out: Path, n_components: int = 45) -> Path:
     """Paper figure 12 (c-d): weights of the leading principal components of the test
-    trajectories of each reward stage, and all of them projected on the first two."""
+    trajectories of each reward stage (log scale, as the paper's), and all of them projected
+    on the first two. k trajectories of a stage span at most k - 1 directions, so the
+    weights say something only with many evaluations per stage (the paper's 45 components
+    need 46); stages with fewer than three are left out of the weights panel."""
     plt = _pyplot()
     x, index, eta = trajectory_matrix(run)
     weights, proj = principal_components(x)
     stages = eval_stages(run)
-    labels = np.array([stages.get(int(i), "all") for i in index])
+    # no stage column: one group; otherwise an episode file without its eval.csv row (an
+    # interrupted run) belongs to no group
+    labels = np.array([stages.get(int(i), "") if stages else "all" for i in index])
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
     for stage in dict.fromkeys(labels):  # in order of appearance
         mask = labels == stage
-        if mask.sum() >= 2:
+        if stage and mask.sum() >= 3:
             w, _ = principal_components(x[mask])
             m = min(n_components, len(w))
             axes[0].plot(np.arange(1, m + 1), w[:m], marker=".", label=f"{stage} ({int(mask.sum())} trajectories)")
+    axes[0].set_yscale("log")
+    if not axes[0].lines:
+        axes[0].text(0.5, 0.5, "fewer than 3 test trajectories per stage", ha="center", va="center",
+                     transform=axes[0].transAxes)
     from matplotlib.ticker import MaxNLocator
 
     axes[0].xaxis.set_major_locator(MaxNLocator(integer=True))
     axes[0].set_xlabel("principal component")
     axes[0].set_ylabel("fraction of variance")
-    axes[0].legend(fontsize=8)
+    if axes[0].lines:
+        axes[0].legend(fontsize=8)
     points = axes[1].scatter(proj[:, 0], proj[:, 1] if proj.shape[1] > 1 else np.zeros(len(proj)),
                              c=eta, cmap="viridis", s=40, edgecolors="k")
     for j in range(len(index)):
@@ -328,17 +393,17 @@ def trajectory_figure(run: Run, out: Path, n_components: int = 45) -> Path:
     return out
 
 
-def finray_figures(run: Run, baseline: dict[str, dict[str, Any]] | None = None) -> list[Path]:
+def finray_figures(run: Run, baseline: Baseline | None = None) -> list[Path]:
     """Every fin-ray figure the run folder has the data for, into its ``figures/``."""
     written: list[Path] = []
     if not is_finray(run):
         return written
     fig_dir = run.path / "figures"
-    if run.evals.get("interactions") is not None and len(run.evals["interactions"]):
-        if {"test_return_gs", "test_return_lf"} & set(run.evals):
-            written.append(reward_figure(run, fig_dir / "rewards.png"))
+    if len(run.evals.get("interactions", ())) and {"test_return_gs", "test_return_lf"} & set(run.evals):
+        written.append(reward_figure(run, fig_dir / "rewards.png"))
     if episode_files(run):
         written.append(control_figure(run, fig_dir / "control.png", baseline))
-        if trajectory_matrix(run)[0].shape[0] >= 2:
+        x = trajectory_matrix(run)[0]
+        if x.shape[0] >= 2 and np.ptp(x, axis=0).max() > 0:
             written.append(trajectory_figure(run, fig_dir / "trajectories.png"))
     return written

@@ -34,7 +34,9 @@ class Replay:
     shapes: dict[int, np.ndarray] = field(default_factory=dict)  # control step -> ray (n, 2)
     thrust: np.ndarray = field(default_factory=lambda: np.zeros(0))
     power: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    failed: str = ""
+    failed: str = ""  # why the re-run simulation stopped early
+    difference: float = 0.0  # from the stored thrust and power, relative to max |C_P,i|
+    first_different: int | None = None  # first control step beyond the tolerance
 
 
 def _drive(env: Any, n_steps: int, step: Callable[[int], tuple[Any, ...]], snapshot_steps: Sequence[int],
@@ -69,62 +71,87 @@ def make_env(run: Run) -> Any:
     return env
 
 
+def _difference(replay: Replay, thrust: np.ndarray, power: np.ndarray, tolerance: float) -> None:
+    """Set ``replay.difference`` (largest |difference| of thrust and power per step from the
+    stored ones, relative to the largest stored |C_P,i|; inf when the replay ended early)
+    and ``replay.first_different`` (the first control step beyond ``tolerance``)."""
+    m = min(len(replay.thrust), len(thrust))
+    scale = max(float(np.max(np.abs(power))) if len(power) else 1.0, 1e-12)
+    per_step = np.maximum(np.abs(replay.thrust[:m] - thrust[:m]), np.abs(replay.power[:m] - power[:m])) / scale
+    replay.difference = float(per_step.max(initial=0.0))
+    over = np.flatnonzero(per_step > tolerance)
+    replay.first_different = int(over[0]) + 1 if over.size else None
+    if m < len(thrust):  # the replay diverged where the stored episode did not
+        replay.difference = np.inf
+        replay.first_different = replay.first_different or m + 1
+
+
 def replay_run(
     run: Run,
     eval_index: int | None = None,
     episode: int = 0,
     snapshot_steps: Sequence[int] = PAPER_SNAPSHOTS,
     last: int = 20,
-) -> tuple[Replay, dict[str, Any], int, float]:
+    tolerance: float = 1e-6,
+) -> tuple[Replay, dict[str, Any], int]:
     """Re-run test episode ``episode`` of evaluation ``eval_index`` (default: the last).
-    Returns the replay, the stored episode, the evaluation's index and the largest
-    difference of the replayed thrust and power per step from the stored ones, relative to
-    the largest |C_P,i|."""
+    Returns the replay (with its difference from the stored thrust and power), the stored
+    episode and the evaluation's index."""
     ep, index = pick_episode(run, eval_index, episode)
     env = make_env(run)
     actions = ep["actions"]
     n = len(actions)
     bad = [s for s in snapshot_steps if not 1 <= s <= n]
     if bad:
-        raise ValueError(f"snapshot steps {bad} are outside the episode's control steps 1..{n}")
+        why = f" (the stored episode diverged: {ep['failed']})" if ep["failed"] else ""
+        raise ValueError(f"snapshot steps {bad} are outside the episode's control steps 1..{n}{why}")
     env.reset(seed=ep["seed"])
     replay = _drive(env, n, lambda i: env.step(actions[i - 1]), snapshot_steps,
                     range(max(1, n - last + 1), n + 1), f"RL (evaluation {index})")
-    stored = ep["physics"]
-    m = min(len(replay.thrust), len(stored["thrust"]))
-    scale = max(float(np.max(np.abs(stored["power"]))) if len(stored["power"]) else 1.0, 1e-12)
-    diff = max(float(np.max(np.abs(replay.thrust[:m] - stored["thrust"][:m]), initial=0.0)),
-               float(np.max(np.abs(replay.power[:m] - stored["power"][:m]), initial=0.0))) / scale
-    if m < len(stored["thrust"]):
-        diff = np.inf  # the replay diverged where the stored episode did not
-    return replay, ep, index, diff
+    _difference(replay, ep["physics"]["thrust"], ep["physics"]["power"], tolerance)
+    return replay, ep, index
 
 
-def replay_baseline(run: Run, baseline_dir: str | Path, case: str | None = None, n_steps: int | None = None,
-                    snapshot_steps: Sequence[int] = (80,), last: int = 20) -> Replay:
+def replay_baseline(run: Run, baseline_dir: str | Path, case: str | None = None, last: int = 20,
+                    tolerance: float = 1e-6) -> Replay:
     """The baseline's best sinusoid (``case``: thrust, efficiency or unactuated; default
-    :func:`comparison_case`) in the run's environment."""
-    from aptrl.analysis.finray import read_baseline
+    :func:`comparison_case`) re-run in the run's environment, snapshot at its last control
+    step, with its difference from the baseline's stored series."""
+    from aptrl.analysis.finray import check_baseline, read_baseline
     from aptrl.baselines.sinusoid import Case
 
     case = case or comparison_case(run)
     if case not in BASELINE_CASES:
         raise ValueError(f"baseline case must be one of {BASELINE_CASES}, got {case!r}")
-    best = read_baseline(baseline_dir)
-    if case not in best:
-        raise ValueError(f"{baseline_dir} has no best {case!r} case")
-    c = Case(best[case]["epsilon0"], best[case]["phi_deg"])
+    baseline = read_baseline(baseline_dir)
+    check_baseline(run, baseline)
+    entry = baseline.case(case)
+    c = Case(entry["epsilon0"], entry["phi_deg"])
     env = make_env(run)
-    n = n_steps or env.n_control
+    n = len(entry["series"]["thrust"])
     env.reset(options={"epsilon": float(c.offset(env, 0)[0])})
     label = f"best {case} sinusoid (eps0 {c.epsilon0:.4f}, phi {c.phi_deg:.0f})"
-    return _drive(env, n, lambda i: env.step_prescribed(c.offset(env, i)), snapshot_steps,
-                  range(max(1, n - last + 1), n + 1), label)
+    replay = _drive(env, n, lambda i: env.step_prescribed(c.offset(env, i)), (n,),
+                    range(max(1, n - last + 1), n + 1), label)
+    _difference(replay, entry["series"]["thrust"], entry["series"]["power"], tolerance)
+    if not replay.difference <= tolerance:
+        raise RuntimeError(
+            f"the baseline's {label}, re-run in this run's environment, does not reproduce its stored series"
+            f" ({_why(replay)}): the baseline {baseline.path} was made by commit {baseline.git_commit}, whose"
+            " solver or defaults differ from this one")
+    return replay
+
+
+def _why(replay: Replay) -> str:
+    where = f"from control step {replay.first_different}" if replay.first_different else ""
+    if replay.failed:
+        return f"the replay diverged: {replay.failed}" + (f"; it differs {where}" if where else "")
+    return f"largest difference {replay.difference:.3g} of max |C_P,i| {where}".strip()
 
 
 def vorticity_figure(replay: Replay, config: Any, out: Path, baseline: Replay | None = None) -> Path:
-    """Paper figures 6 and 10: vorticity at the snapshot steps, with the baseline's last
-    step as the final panel; one colour range for all panels."""
+    """Paper figures 6 and 10: vorticity at the snapshot steps, with the baseline's at its
+    last control step as the final panel; one colour range for all panels."""
     from aptrl.analysis.figures import _pyplot
     from aptrl.solvers.fsi.plotting import WINDOW, draw_vorticity, vorticity_limit
 
@@ -194,24 +221,28 @@ def replay_figures(
 ) -> tuple[list[Path], float]:
     """Re-run a test episode (and the baseline's best sinusoid when a baseline folder is
     given) and write ``figures/vorticity_evalNNNNN.png`` and ``figures/shapes_evalNNNNN.png``.
-    Returns the figures and the replay's difference from the stored episode; a difference
-    above ``tolerance`` (a run made with another solver revision) raises."""
+    Returns the figures and the replay's difference from the stored episode. A replay that
+    does not reproduce its stored numbers within ``tolerance`` (relative to max |C_P,i|)
+    raises: a run made by a solver with other numerics, or on a machine whose round-off
+    differs (the flow amplifies it over thousands of steps; raise the tolerance for that)."""
+    import platform
+
+    import numpy
+
     run = load_run(path)
-    replay, ep, index, diff = replay_run(run, eval_index, episode, snapshot_steps, last)
-    if not diff <= tolerance:
-        commit = run.meta.get("git_commit", "?")
+    replay, ep, index = replay_run(run, eval_index, episode, snapshot_steps, last, tolerance)
+    if not replay.difference <= tolerance:
+        meta = run.meta
         raise RuntimeError(
-            f"the replay does not reproduce the stored episode (largest difference {diff:.3g} of max |C_P,i|,"
-            f" tolerance {tolerance:g}): the run was made by commit {commit}, whose solver differs from this one")
-    base = None
-    if baseline_dir is not None:
-        n = len(ep["actions"])
-        last_snapshot = (max(snapshot_steps),) if snapshot_steps else ()
-        base = replay_baseline(run, baseline_dir, case, n, last_snapshot, last)
+            f"the replay does not reproduce the stored episode ({_why(replay)}; tolerance {tolerance:g}). "
+            f"The run was made by commit {meta.get('git_commit', '?')} on {meta.get('host', '?')} with numpy "
+            f"{meta.get('numpy', '?')}; this is {platform.node()} with numpy {numpy.__version__}: other solver "
+            "numerics, or round-off of another machine grown by the flow (then --tolerance)")
+    base = replay_baseline(run, baseline_dir, case, last, tolerance) if baseline_dir is not None else None
     config = replay.config
     fig_dir = run.path / "figures"
     written = []
     if replay.snapshots:
         written.append(vorticity_figure(replay, config, fig_dir / f"vorticity_eval{index:05d}.png", base))
     written.append(shapes_figure(replay, config, fig_dir / f"shapes_eval{index:05d}.png", base))
-    return written, diff
+    return written, replay.difference
