@@ -35,7 +35,9 @@ def ray_instance():
 
 @pytest.mark.parametrize("strategy, workers", [("apt", 2), ("spt", 2)])
 def test_strategies_run_with_workers_as_ray_actors(tmp_path, ray_instance, strategy, workers):
-    trainer = Trainer(config(tmp_path, backend="ray", strategy=strategy, workers=workers))
+    # a 5 ms step paces the workers: free, they can take all 600 steps before the learner's
+    # first published weights reach them (which is APT working, but leaves nothing to check)
+    trainer = Trainer(config(tmp_path, backend="ray", strategy=strategy, workers=workers, step_cost=0.005))
     result = trainer.run()
     assert result.interactions == 600 and not result.interrupted
     assert trainer.buffer.total_inserted == 600
