@@ -49,7 +49,10 @@ def read_csv(path):
 
 @pytest.mark.parametrize("strategy, workers", [("st", 1), ("spt", 2), ("apt", 2)])
 def test_strategies_write_a_complete_run_folder(tmp_path, strategy, workers):
-    trainer = Trainer(config(tmp_path, strategy=strategy, workers=workers))
+    # APT's workers never wait for each other: on a free env the first one up could take all
+    # 600 steps while the other still imports torch; 10 ms steps leave room for both
+    pace = {"step_cost": 0.01} if strategy == "apt" else {}
+    trainer = Trainer(config(tmp_path, strategy=strategy, workers=workers, **pace))
     result = trainer.run()
     run = Path(result.run_dir)
     assert result.interactions == 600 and not result.interrupted
@@ -302,7 +305,7 @@ def test_negative_time_limit_is_rejected(tmp_path):
 
 def test_apt_workers_pick_up_newer_weights(tmp_path):
     trainer = Trainer(
-        config(tmp_path, strategy="apt", workers=2, interactions=800, step_cost=0.002, schedule={"publish_every": 2})
+        config(tmp_path, strategy="apt", workers=2, interactions=800, step_cost=0.005, schedule={"publish_every": 2})
     )
     trainer.run()
     stored = trainer.buffer.stored()
