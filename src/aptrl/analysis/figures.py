@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.analysis.runs import Run, load_run
+from aptrl.analysis.runs import Run, load_run, reward_stages
 
 
 def _pyplot():
@@ -23,6 +23,32 @@ def _pyplot():
     except ImportError as exc:  # pragma: no cover
         raise RuntimeError("figures need matplotlib: pip install 'aptrl[plots]'") from exc
     return plt
+
+
+def save_figure(fig: Any, out: Path, dpi: int = 120, tight: bool = True) -> Path:
+    """Lay ``fig`` out, write it to ``out`` (making its folder) and close it. ``tight=False``
+    crops at saving instead (for figures whose colour bar spans several axes)."""
+    plt = _pyplot()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if tight:
+        fig.tight_layout()
+        fig.savefig(out, dpi=dpi)
+    else:
+        fig.savefig(out, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def fit_ylim_after(ax: Any, skip: int = 10) -> None:
+    """Limit the y axis to the finite values of ``ax``'s lines past their first ``skip``
+    points (running ratios swing wildly over the impulsive start), padded by 10 %."""
+    settled = [np.asarray(line.get_ydata()[skip:], dtype=float) for line in ax.get_lines()]
+    settled = [y[np.isfinite(y)] for y in settled]
+    settled = [y for y in settled if y.size]
+    if settled:
+        lo, hi = min(float(y.min()) for y in settled), max(float(y.max()) for y in settled)
+        pad = 0.1 * max(hi - lo, 1e-3)
+        ax.set_ylim(lo - pad, hi + pad)
 
 
 def compare_learning_curves(
@@ -61,26 +87,13 @@ def compare_learning_curves(
     axes[0].legend()
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def _mark_stages(axes: Any, run: Run, colour: str) -> None:
     """Dashed lines where a reward schedule switches stage (``test_return`` changes reward there)."""
-    cfg = run.config
-    if not cfg.get("reward"):
-        return
-    from aptrl.envs.rewards import RewardSchedule
-
-    try:
-        stages = RewardSchedule.parse(str(cfg["reward"]), int(cfg.get("interactions", 0))).stages
-    except ValueError:
-        return
     m = run.metrics
-    for name, start in stages[1:]:
+    for name, start in reward_stages(run)[1:]:
         axes[0].axvline(max(start, 1), color=colour, ls="--", lw=0.8)
         axes[0].annotate(f" -> {name}", (max(start, 1), 0.98), xycoords=("data", "axes fraction"), va="top",
                          fontsize=9, color=colour)
@@ -115,11 +128,7 @@ def telemetry(run: Run, out: Path) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.suptitle(f"{run.label}: {run.path.name}")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def report(paths: Sequence[str | Path], out: Path | None = None, baseline: str | Path | None = None) -> list[Path]:

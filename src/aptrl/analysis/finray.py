@@ -26,16 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.analysis.runs import Run, load_episodes
+from aptrl.analysis.figures import _pyplot, fit_ylim_after, save_figure
+from aptrl.analysis.runs import Run, load_episodes, reward_stages
 
 #: the baseline's cases that a figure can compare with (keys of its best.json)
 BASELINE_CASES = ("thrust", "efficiency", "unactuated")
-
-
-def _pyplot() -> Any:
-    from aptrl.analysis.figures import _pyplot as pyplot
-
-    return pyplot()
 
 
 def is_finray(run: Run) -> bool:
@@ -200,14 +195,7 @@ def control_figure(
             axes[2].plot(n, s["efficiency"], color=colour, label=label)
     axes[1].set_ylabel("thrust per control step C_T,i")
     axes[2].set_ylabel("running efficiency eta_i")
-    settled = [line.get_ydata()[10:] for line in axes[2].get_lines()]  # past the impulsive start
-    settled = [np.asarray(y, dtype=float) for y in settled if len(y)]
-    settled = [y[np.isfinite(y)] for y in settled]
-    if any(y.size for y in settled):
-        lo = min(float(y.min()) for y in settled if y.size)
-        hi = max(float(y.max()) for y in settled if y.size)
-        pad = 0.1 * max(hi - lo, 1e-3)
-        axes[2].set_ylim(lo - pad, hi + pad)
+    fit_ylim_after(axes[2])
     for a in axes:
         a.grid(alpha=0.3)
     for a in axes[1:]:
@@ -219,23 +207,7 @@ def control_figure(
                  + (f" ({at:,} interactions)" if at is not None else "")
                  + f", sum C_T = {phys['thrust'].sum():.1f}, eta = {eta:.3f}"
                  + (f", failed: {ep['failed']}" if ep["failed"] else ""))
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
-
-
-def _stage_spans(run: Run) -> list[tuple[str, float]]:
-    """(reward name, first interaction) of each stage of the run's reward schedule."""
-    from aptrl.envs.rewards import RewardSchedule
-
-    cfg = run.config
-    try:
-        stages = RewardSchedule.parse(str(cfg.get("reward") or "thrust"), int(cfg.get("interactions", 0))).stages
-    except ValueError:
-        return []
-    return [(name, float(start)) for name, start in stages]
+    return save_figure(fig, out)
 
 
 def eval_stages(run: Run) -> dict[int, str]:
@@ -267,7 +239,7 @@ def reward_figure(run: Run, out: Path) -> Path:
     failed = (ev["test_failed"][order] > 0) if "test_failed" in ev else np.zeros(len(x), dtype=bool)
     eta = np.where(failed, np.nan, ev["test_efficiency_final"][order])  # mean over the test episodes
     curves = {"gs": ("r_GS", "C4"), "lf": ("r_LF", "C1")}
-    spans = _stage_spans(run)
+    spans = reward_stages(run)
     stage = np.asarray([str(v) for v in ev["stage"]])[order] if "stage" in ev else np.full(len(x), "")
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     ax = axes[0]
@@ -299,11 +271,7 @@ def reward_figure(run: Run, out: Path) -> Path:
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle(f"{run.label}: reward stages {str(run.config.get('reward'))!r}")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def trajectory_matrix(run: Run, episode: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -343,14 +311,16 @@ def principal_components(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return var / var.sum(), (u * s)[:, :k]
 
 
-def trajectory_figure(run: Run, out: Path, n_components: int = 45) -> Path:
+def trajectory_figure(run: Run, out: Path, n_components: int = 45,
+                      data: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Path:
     """Paper figure 12 (c-d): weights of the leading principal components of the test
     trajectories of each reward stage (log scale, as the paper's), and all of them projected
     on the first two. k trajectories of a stage span at most k - 1 directions, so the
     weights say something only with many evaluations per stage (the paper's 45 components
-    need 46); stages with fewer than three are left out of the weights panel."""
+    need 46); stages with fewer than three are left out of the weights panel. ``data``:
+    :func:`trajectory_matrix` of the run, when the caller has it already."""
     plt = _pyplot()
-    x, index, eta = trajectory_matrix(run)
+    x, index, eta = data if data is not None else trajectory_matrix(run)
     weights, proj = principal_components(x)
     stages = eval_stages(run)
     # no stage column: one group; otherwise an episode file without its eval.csv row (an
@@ -386,11 +356,7 @@ def trajectory_figure(run: Run, out: Path, n_components: int = 45) -> Path:
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle(f"{run.label}: test trajectories in state-action space")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def finray_figures(run: Run, baseline: Baseline | None = None) -> list[Path]:
@@ -403,7 +369,7 @@ def finray_figures(run: Run, baseline: Baseline | None = None) -> list[Path]:
         written.append(reward_figure(run, fig_dir / "rewards.png"))
     if episode_files(run):
         written.append(control_figure(run, fig_dir / "control.png", baseline))
-        x = trajectory_matrix(run)[0]
-        if x.shape[0] >= 2 and np.ptp(x, axis=0).max() > 0:
-            written.append(trajectory_figure(run, fig_dir / "trajectories.png"))
+        data = trajectory_matrix(run)
+        if data[0].shape[0] >= 2 and np.ptp(data[0], axis=0).max() > 0:
+            written.append(trajectory_figure(run, fig_dir / "trajectories.png", data=data))
     return written

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from aptrl.analysis.figures import _pyplot, save_figure
 from aptrl.analysis.finray import BASELINE_CASES, comparison_case, pick_episode
 from aptrl.analysis.runs import Run, load_run
 
@@ -152,7 +153,6 @@ def _why(replay: Replay) -> str:
 def vorticity_figure(replay: Replay, config: Any, out: Path, baseline: Replay | None = None) -> Path:
     """Paper figures 6 and 10: vorticity at the snapshot steps, with the baseline's at its
     last control step as the final panel; one colour range for all panels."""
-    from aptrl.analysis.figures import _pyplot
     from aptrl.solvers.fsi.plotting import WINDOW, draw_vorticity, vorticity_limit
 
     plt = _pyplot()
@@ -173,17 +173,12 @@ def vorticity_figure(replay: Replay, config: Any, out: Path, baseline: Replay | 
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     fig.colorbar(image, ax=axes, label="vorticity (1/s)", shrink=0.7)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110, tight=False)
 
 
 def shapes_figure(replay: Replay, config: Any, out: Path, baseline: Replay | None = None) -> Path:
     """Paper figures 7 and 11: the ray at the end of each of the last control steps,
     darker for later steps; the baseline beside it."""
-    from aptrl.analysis.figures import _pyplot
-
     plt = _pyplot()
     sets = [replay] + ([baseline] if baseline is not None else [])
     fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.5), squeeze=False, sharey=True)
@@ -202,11 +197,7 @@ def shapes_figure(replay: Replay, config: Any, out: Path, baseline: Replay | Non
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("y / L")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def replay_figures(

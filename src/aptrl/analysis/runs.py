@@ -53,6 +53,20 @@ class Run:
         return strategy if strategy == "ST" else f"{strategy}-{cfg.get('workers', '?')}"
 
 
+def reward_stages(run: Run) -> list[tuple[str, int]]:
+    """(reward name, first interaction) of each stage of the run's reward schedule; empty
+    for a run on the env's own reward."""
+    from aptrl.envs.rewards import RewardSchedule
+
+    cfg = run.config
+    if not cfg.get("reward"):
+        return []
+    try:
+        return list(RewardSchedule.parse(str(cfg["reward"]), int(cfg.get("interactions", 0))).stages)
+    except ValueError:
+        return []
+
+
 def load_run(path: str | Path) -> Run:
     """Load ``config.json``, ``metrics.csv``, ``eval.csv`` and ``status.json`` of a run folder."""
     path = Path(path)

@@ -245,12 +245,9 @@ def best_series(out: Path, best: dict[str, Any]) -> None:
             axes[1].plot(d["efficiency"], label=label)
     axes[0].set_ylabel("C_T,i")
     axes[1].set_ylabel("running efficiency eta_i")
-    settled = [line.get_ydata()[10:] for line in axes[1].get_lines()]  # past the impulsive start
-    settled = [y for y in settled if len(y)]
-    if settled:
-        lo, hi = min(float(np.min(y)) for y in settled), max(float(np.max(y)) for y in settled)
-        pad = 0.1 * max(hi - lo, 1e-3)
-        axes[1].set_ylim(lo - pad, hi + pad)
+    from aptrl.analysis.figures import fit_ylim_after
+
+    fit_ylim_after(axes[1])  # past the impulsive start
     for ax in axes:
         ax.set_xlabel("control step i")
         ax.grid(alpha=0.3)

@@ -262,10 +262,11 @@ class Trainer:
         for _ in range(n):
             batch = self.buffer.sample(self.batch_size, self.agent.device)
             self._last_agent_metrics = self.agent.update(batch)
-            self._trained_stage = self._stage_name()
             self._updates_since_publish += 1
             if self.cfg.strategy == "apt" and self._updates_since_publish >= self.cfg.schedule.publish_every:
                 self._publish()
+        if n > 0:  # the stage cannot change within one call
+            self._trained_stage = self._stage_name()
         self._busy += time.perf_counter() - t0
 
     def _publish(self) -> None:
