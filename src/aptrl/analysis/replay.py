@@ -63,7 +63,7 @@ def _drive(env: Any, n_steps: int, step: Callable[[int], tuple[Any, ...]], snaps
 
 def make_env(run: Run) -> Any:
     """A fresh environment exactly as the run's evaluator made it (no simulated step cost)."""
-    from aptrl.training.worker import EnvSpec
+    from aptrl.envs.spec import EnvSpec
 
     cfg = run.config
     env = EnvSpec(str(cfg["env"]), dict(cfg.get("env_kwargs", {}))).make(with_cost=False).unwrapped

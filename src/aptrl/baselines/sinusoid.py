@@ -62,7 +62,7 @@ def run_case(case: Case, env_kwargs: dict[str, Any], trajectory_dir: str | None 
     """One episode with the sinusoidal offset; totals and efficiency (or the failure)."""
     import aptrl  # noqa: F401  (registers the env ids in a worker process)
     from aptrl.envs.finray import FinRayEnv
-    from aptrl.training.rundir import git_commit
+    from aptrl.provenance import git_commit
 
     env = FinRayEnv(**env_kwargs)
     env.reset(options={"epsilon": case.offset(env, 0)[0]})
@@ -144,7 +144,7 @@ def grid_search(
                 f"{out} holds a baseline with other env_kwargs ({previous.get('env_kwargs')}); "
                 "use another --out to run a different setup"
             )
-    from aptrl.training.rundir import provenance
+    from aptrl.provenance import provenance
 
     meta.write_text(json.dumps({"kind": "baseline", "config": setup, **provenance()}, indent=2))
     cases = [Case(e, p) for e in epsilon0 for p in phi_deg]
@@ -159,7 +159,7 @@ def grid_search(
         print(f"baseline: {len(cases)} cases and the unactuated reference, {done} done{retry}, "
               f"{len(todo)} to run on {workers} worker(s)")
     if todo:
-        from aptrl.training.backends import single_threaded_children
+        from aptrl.processes import single_threaded_children
 
         args = [(c, env_kwargs, str(out)) for c in todo]
         if workers == 1:

@@ -11,43 +11,18 @@ do not change.
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
 import os
 import queue
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
+from aptrl.processes import single_threaded_children
 from aptrl.replay.buffer import transition_dtype
 from aptrl.replay.transport import TransitionRing, WeightBoard
 from aptrl.training.worker import N_STATS, EnvInfo, EnvSpec, WorkerChannels, WorkerSetup, worker_main
-
-# Libraries read these at import: a worker must use one thread, or N workers and the
-# learner fight over the cores (REFERENCE.md section 4).
-_SINGLE_THREAD_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "NUMBA_NUM_THREADS": "1",
-}
-
-
-@contextlib.contextmanager
-def single_threaded_children() -> Iterator[None]:
-    """Temporarily set thread-count variables so spawned children inherit them."""
-    saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
-    os.environ.update(_SINGLE_THREAD_ENV)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def worker_seed(seed: int, worker_id: int, restart: int = 0) -> int:

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.training.worker import EnvInfo, EnvSpec, scale_action
+from aptrl.envs.spec import EnvSpec
+from aptrl.training.worker import EnvInfo, scale_action
 
 
 @dataclass
@@ -186,7 +187,7 @@ class Evaluator:
     """Owns the evaluator process; at most one evaluation runs, the latest request waits."""
 
     def __init__(self, setup: EvalSetup) -> None:
-        from aptrl.training.backends import single_threaded_children
+        from aptrl.processes import single_threaded_children
 
         ctx = mp.get_context("spawn")
         self.requests = ctx.Queue()

@@ -49,8 +49,9 @@ from typing import Any
 
 import numpy as np
 
+from aptrl.processes import SINGLE_THREAD_ENV
 from aptrl.replay.transport import RowLayout
-from aptrl.training.backends import _SINGLE_THREAD_ENV, WorkerBackend
+from aptrl.training.backends import WorkerBackend
 from aptrl.training.worker import N_STATS, STAT_EPISODES, STAT_FAULTS, WorkerChannels, WorkerSetup
 
 try:  # optional dependency: pip install 'aptrl[ray]'
@@ -257,7 +258,7 @@ class RayBackend(WorkerBackend):
         """Actor ``k`` with the current weights and ``permits`` lock-step permits (None: APT)."""
         weights = self._weights if self._weights is not None else (None, -1)
         actor = self._actor_class.options(max_concurrency=4, num_cpus=1, max_restarts=0,
-                                          runtime_env={"env_vars": dict(_SINGLE_THREAD_ENV)}
+                                          runtime_env={"env_vars": dict(SINGLE_THREAD_ENV)}
                                           ).remote(self._setup(k), self.dtype, self.ring_capacity, permits, *weights)
         self._sent_version[k] = weights[1]
         self.actors[k] = actor

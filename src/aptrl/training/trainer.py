@@ -33,6 +33,7 @@ from aptrl.training.backends import LocalBackend
 
 if TYPE_CHECKING:
     from aptrl.training.ray_backend import RayBackend
+from aptrl.envs.spec import EnvSpec
 from aptrl.training.config import TrainConfig
 from aptrl.training.evaluator import EvalRequest, EvalSetup, Evaluator
 from aptrl.training.limiter import UTDLimiter
@@ -43,7 +44,6 @@ from aptrl.training.worker import (
     STAT_FAULTS,
     STAT_LAST_RETURN,
     STAT_WAIT,
-    EnvSpec,
     probe_env,
 )
 

@@ -22,10 +22,12 @@ import os
 import signal
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from aptrl.envs.spec import EnvSpec
 
 # Stats slots per worker in the shared stats array (float64, single writer: the worker).
 STAT_ACTIVE, STAT_WAIT, STAT_STEPS, STAT_EPISODES, STAT_FAULTS, STAT_LAST_RETURN, STAT_HEARTBEAT = range(7)
@@ -35,31 +37,6 @@ CHECK_INTERVAL = 0.001  # seconds between two looks at the stop flag, parent and
 
 class EpisodeAborted(RuntimeError):
     """The env reported ``info["aborted"]``: its episode ended on a failure, no valid transition."""
-
-
-@dataclass(frozen=True)
-class EnvSpec:
-    """How to build the environment in any process (picklable)."""
-
-    env_id: str
-    kwargs: dict[str, Any] = field(default_factory=dict)
-    step_cost: float = 0.0
-    step_cost_sigma: float = 0.0
-
-    def make(self, cost_seed: int | None = None, with_cost: bool = True) -> Any:
-        import gymnasium as gym
-
-        import aptrl  # noqa: F401  (registers the package's ids in this process)
-
-        try:
-            env = gym.make(self.env_id, **self.kwargs)
-        except gym.error.Error as exc:
-            raise ValueError(f"cannot make environment {self.env_id!r}: {exc}") from exc
-        if with_cost and self.step_cost > 0:
-            from aptrl.envs.wrappers import SimulatedCost
-
-            env = SimulatedCost(env, self.step_cost, self.step_cost_sigma, seed=cost_seed)
-        return env
 
 
 @dataclass(frozen=True)
