@@ -11,44 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from aptrl.analysis.plotting import pyplot, save_figure
 from aptrl.analysis.runs import Run, load_run, reward_stages
-
-
-def _pyplot():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:  # pragma: no cover
-        raise RuntimeError("figures need matplotlib: pip install 'aptrl[plots]'") from exc
-    return plt
-
-
-def save_figure(fig: Any, out: Path, dpi: int = 120, tight: bool = True) -> Path:
-    """Lay ``fig`` out, write it to ``out`` (making its folder) and close it. ``tight=False``
-    crops at saving instead (for figures whose colour bar spans several axes)."""
-    plt = _pyplot()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if tight:
-        fig.tight_layout()
-        fig.savefig(out, dpi=dpi)
-    else:
-        fig.savefig(out, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
-    return out
-
-
-def fit_ylim_after(ax: Any, skip: int = 10) -> None:
-    """Limit the y axis to the finite values of ``ax``'s lines past their first ``skip``
-    points (running ratios swing wildly over the impulsive start), padded by 10 %."""
-    settled = [np.asarray(line.get_ydata()[skip:], dtype=float) for line in ax.get_lines()]
-    settled = [y[np.isfinite(y)] for y in settled]
-    settled = [y for y in settled if y.size]
-    if settled:
-        lo, hi = min(float(y.min()) for y in settled), max(float(y.max()) for y in settled)
-        pad = 0.1 * max(hi - lo, 1e-3)
-        ax.set_ylim(lo - pad, hi + pad)
 
 
 def compare_learning_curves(
@@ -56,7 +20,7 @@ def compare_learning_curves(
 ) -> Path:
     """The paper's strategy-comparison figure: test return vs interactions, vs wall time
     (linear), and vs wall time (log), one line per run (labelled ``APT-4`` etc. by default)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     spans = []
     for k, run in enumerate(runs):
@@ -105,7 +69,7 @@ def _mark_stages(axes: Any, run: Run, colour: str) -> None:
 
 def telemetry(run: Run, out: Path) -> Path:
     """Interactions and updates over time, learner/worker busy fractions, policy lag."""
-    plt = _pyplot()
+    plt = pyplot()
     m = run.metrics
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     t = m.get("wall_time", np.zeros(0))

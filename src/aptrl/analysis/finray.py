@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.analysis.figures import _pyplot, fit_ylim_after, save_figure
+from aptrl.analysis.plotting import fit_ylim_after, pyplot, save_figure
 from aptrl.analysis.runs import Run, load_episodes, reward_stages
 
 #: the baseline's cases that a figure can compare with (keys of its best.json)
@@ -78,7 +78,7 @@ _REWARD_KWARGS = ("reward", "reward_constants")
 
 def read_baseline(path: str | Path) -> Baseline:
     """A baseline folder (``aptrl baseline``): its best cases with their per-step series."""
-    from aptrl.baselines.sinusoid import Case
+    from aptrl.baselines.cases import Case
 
     path = Path(path)
     best_file = path / "best.json"
@@ -161,7 +161,7 @@ def control_figure(
     both against the baseline's ``case`` (default: :func:`comparison_case`) and the
     unactuated ray when a baseline is given.
     """
-    plt = _pyplot()
+    plt = pyplot()
     ep, index = pick_episode(run, eval_index)
     phys = ep["physics"]
     steps = np.arange(1, len(ep["rewards"]) + 1)
@@ -232,7 +232,7 @@ def reward_figure(run: Run, out: Path) -> Path:
     where the run trained on that reward, dashed where it only evaluates (eta is never
     trained on: dotted). The right panel (eta itself) is not in the paper. Evaluations
     whose test episode diverged are left out and marked."""
-    plt = _pyplot()
+    plt = pyplot()
     ev = run.evals
     order = np.argsort(ev["interactions"], kind="stable")
     x = ev["interactions"][order]
@@ -319,7 +319,7 @@ def trajectory_figure(run: Run, out: Path, n_components: int = 45,
     weights say something only with many evaluations per stage (the paper's 45 components
     need 46); stages with fewer than three are left out of the weights panel. ``data``:
     :func:`trajectory_matrix` of the run, when the caller has it already."""
-    plt = _pyplot()
+    plt = pyplot()
     x, index, eta = data if data is not None else trajectory_matrix(run)
     weights, proj = principal_components(x)
     stages = eval_stages(run)

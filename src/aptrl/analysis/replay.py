@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.analysis.figures import _pyplot, save_figure
 from aptrl.analysis.finray import BASELINE_CASES, comparison_case, pick_episode
+from aptrl.analysis.plotting import pyplot, save_figure
 from aptrl.analysis.runs import Run, load_run
 
 #: the paper's snapshot steps: the 60th, 65th, 70th, 75th and last of 80 control steps
@@ -119,7 +119,7 @@ def replay_baseline(run: Run, baseline_dir: str | Path, case: str | None = None,
     :func:`comparison_case`) re-run in the run's environment, snapshot at its last control
     step, with its difference from the baseline's stored series."""
     from aptrl.analysis.finray import check_baseline, read_baseline
-    from aptrl.baselines.sinusoid import Case
+    from aptrl.baselines.cases import Case
 
     case = case or comparison_case(run)
     if case not in BASELINE_CASES:
@@ -155,7 +155,7 @@ def vorticity_figure(replay: Replay, config: Any, out: Path, baseline: Replay | 
     last control step as the final panel; one colour range for all panels."""
     from aptrl.solvers.fsi.plotting import WINDOW, draw_vorticity, vorticity_limit
 
-    plt = _pyplot()
+    plt = pyplot()
     panels = [(f"{replay.label}, control step {i}", *replay.snapshots[i]) for i in sorted(replay.snapshots)]
     if baseline is not None:
         panels += [(f"{baseline.label}, control step {i}", *baseline.snapshots[i]) for i in sorted(baseline.snapshots)]
@@ -179,7 +179,7 @@ def vorticity_figure(replay: Replay, config: Any, out: Path, baseline: Replay | 
 def shapes_figure(replay: Replay, config: Any, out: Path, baseline: Replay | None = None) -> Path:
     """Paper figures 7 and 11: the ray at the end of each of the last control steps,
     darker for later steps; the baseline beside it."""
-    plt = _pyplot()
+    plt = pyplot()
     sets = [replay] + ([baseline] if baseline is not None else [])
     fig, axes = plt.subplots(1, len(sets), figsize=(5.5 * len(sets), 4.5), squeeze=False, sharey=True)
     L = config.length

@@ -24,38 +24,17 @@ import json
 import math
 import multiprocessing as mp
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-EPSILON0 = tuple(round(0.0002 + 0.0004 * k, 6) for k in range(18))  # [paper]
-PHI_DEG = tuple(range(0, 360, 45))  # [paper]
+from aptrl.analysis.baseline import best_series, heatmaps, region_map
+from aptrl.analysis.plotting import have_matplotlib
+from aptrl.baselines.cases import EPSILON0, PHI_DEG, REFERENCE, REGIONS, Case
 
-
-@dataclass(frozen=True)
-class Case:
-    epsilon0: float
-    phi_deg: float
-
-    @property
-    def name(self) -> str:
-        return f"eps{self.epsilon0:.4f}_phi{int(round(self.phi_deg)):03d}"
-
-    def offset(self, env: Any, i: int) -> np.ndarray:
-        """epsilon(t) = epsilon0 sin(2 pi f t + phi) at the ends of the numerical steps of
-        control step ``i`` (1-based) of a FinRay-v0 ``env``; ``i = 0``: the offset at t = 0."""
-        c = env.config
-        omega, phi = 2 * math.pi * c.motion.frequency, math.radians(self.phi_deg)
-        if i == 0:
-            return np.array([self.epsilon0 * math.sin(phi)])
-        t = ((i - 1) * env.n + np.arange(1, env.n + 1)) * c.dt
-        return self.epsilon0 * np.sin(omega * t + phi)
-
-
-#: the unactuated ray, the reference of the phase regions
-REFERENCE = Case(0.0, 0.0)
+__all__ = ["EPSILON0", "PHI_DEG", "REFERENCE", "REGIONS", "Case", "calibrate", "grid_search", "regions", "run_case",
+           "summarize"]
 
 
 def run_case(case: Case, env_kwargs: dict[str, Any], trajectory_dir: str | None = None) -> dict[str, Any]:
@@ -220,47 +199,13 @@ def summarize(out: Path, cases: list[Case], reference: Case | None = REFERENCE) 
             json.dumps({"reference": {k: ref[k] for k in ("total_thrust", "efficiency")}, "counts": counts,
                         "cases": labelled}, indent=1)
         )
-        region_map(labelled, out / "figures" / "regions.png")
     (out / "best.json").write_text(json.dumps(best, indent=2))
-    heatmaps(rows, out / "figures")
-    best_series(out, best)
+    if have_matplotlib():  # the figures are the plots extra; the numbers above are complete without
+        if ref is not None and not ref["failed"]:
+            region_map(labelled, out / "figures" / "regions.png")
+        heatmaps(rows, out / "figures")
+        best_series(out, best)
     return rows
-
-
-def best_series(out: Path, best: dict[str, Any]) -> None:
-    """Thrust coefficient and running efficiency per control step of the best cases and the
-    unactuated ray, from their trajectories."""
-    plt = _plt()
-    picks = [(k, best[k]) for k in ("thrust", "efficiency", "unactuated") if k in best]
-    if plt is None or not picks:  # pragma: no cover
-        return
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for key, r in picks:
-        path = out / "trajectories" / f"{Case(r['epsilon0'], r['phi_deg']).name}.npz"
-        if not path.exists():
-            continue
-        with np.load(path) as d:
-            label = f"{key}: eps0 {r['epsilon0']:.4f}, phi {r['phi_deg']:.0f}"
-            axes[0].plot(d["thrust"], label=label)
-            axes[1].plot(d["efficiency"], label=label)
-    axes[0].set_ylabel("C_T,i")
-    axes[1].set_ylabel("running efficiency eta_i")
-    from aptrl.analysis.figures import fit_ylim_after
-
-    fit_ylim_after(axes[1])  # past the impulsive start
-    for ax in axes:
-        ax.set_xlabel("control step i")
-        ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=8)
-    fig.suptitle("sinusoidal baseline: best cases and the unactuated ray")
-    fig.tight_layout()
-    fig.savefig(out / "figures" / "best_series.png", dpi=120)
-    plt.close(fig)
-
-
-#: phase regions relative to the unactuated ray (Bodaghi et al.): more thrust only, higher
-#: efficiency only, both, or neither
-REGIONS = ("thrust", "efficiency", "both", "neither", "failed")
 
 
 def regions(rows: list[dict[str, Any]], reference: dict[str, Any]) -> list[dict[str, Any]]:
@@ -277,91 +222,6 @@ def regions(rows: list[dict[str, Any]], reference: dict[str, Any]) -> list[dict[
                     "thrust_gain": r["total_thrust"] / reference["total_thrust"] - 1.0,
                     "efficiency_gain": r["efficiency"] / reference["efficiency"] - 1.0})
     return out
-
-
-def _plt() -> Any:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover
-        return None
-    return plt
-
-
-def _axes(rows: list[dict[str, Any]]) -> tuple[list[float], list[float], tuple[float, float, float, float]]:
-    eps = sorted({r["epsilon0"] for r in rows})
-    phis = sorted({r["phi_deg"] for r in rows})
-    de = (eps[1] - eps[0]) / 2 if len(eps) > 1 else 2e-4
-    dp = (phis[1] - phis[0]) / 2 if len(phis) > 1 else 22.5
-    return eps, phis, (eps[0] - de, eps[-1] + de, phis[0] - dp, phis[-1] + dp)
-
-
-def _mark_failed(ax: Any, points: list[tuple[float, float]]) -> None:
-    """Cross the (epsilon0, phi) of diverged cases."""
-    if points:
-        e, p = zip(*points, strict=True)
-        ax.plot(e, p, "kx", ms=8, label="diverged")
-
-
-def region_map(labelled: list[dict[str, Any]], path: Path) -> None:
-    """Categorical map of :func:`regions` over (epsilon0, phi)."""
-    plt = _plt()
-    if plt is None:  # pragma: no cover
-        return
-    from matplotlib.colors import ListedColormap
-
-    eps, phis, extent = _axes(labelled)
-    grid = np.full((len(phis), len(eps)), np.nan)
-    for r in labelled:
-        grid[phis.index(r["phi_deg"]), eps.index(r["epsilon0"])] = REGIONS.index(r["region"])
-    colours = ["tab:orange", "tab:blue", "tab:green", "lightgrey", "white"]
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.imshow(grid, origin="lower", aspect="auto", cmap=ListedColormap(colours), vmin=-0.5,
-              vmax=len(REGIONS) - 0.5, extent=extent, interpolation="nearest")
-    for name, colour in zip(REGIONS[:4], colours, strict=False):
-        ax.plot([], [], "s", color=colour, ms=10, label=f"{name} ({int(np.sum(grid == REGIONS.index(name)))})")
-    _mark_failed(ax, [(r["epsilon0"], r["phi_deg"]) for r in labelled if r["region"] == "failed"])
-    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="better than unactuated")
-    ax.set_xlabel("epsilon0")
-    ax.set_ylabel("phi [deg]")
-    ax.set_title("sinusoidal baseline: phase regions")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def heatmaps(rows: list[dict[str, Any]], fig_dir: Path) -> None:
-    """Total thrust and efficiency over (epsilon0, phi); diverged cases crossed. Efficiency is
-    shown only where the total thrust is positive: a ray with net drag has no propulsive
-    efficiency (its ratio goes to minus infinity as the thrust falls through zero)."""
-    plt = _plt()
-    if plt is None:  # pragma: no cover
-        return
-    eps, phis, extent = _axes(rows)
-    for key, label in (("total_thrust", "total thrust coefficient sum_i C_T,i"), ("efficiency", "efficiency eta")):
-        grid = np.full((len(phis), len(eps)), np.nan)
-        for r in rows:
-            if not r["failed"] and (key != "efficiency" or r["total_thrust"] > 0):
-                grid[phis.index(r["phi_deg"]), eps.index(r["epsilon0"])] = r[key]
-        fig, ax = plt.subplots(figsize=(8, 4))
-        ax.set_facecolor("lightgrey")
-        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", extent=extent, interpolation="nearest")
-        fig.colorbar(im, ax=ax, label=label)
-        ax.set_xlabel("epsilon0")
-        ax.set_ylabel("phi [deg]")
-        if np.isfinite(grid).any():
-            j, i = np.unravel_index(np.nanargmax(grid), grid.shape)
-            ax.plot(eps[i], phis[j], "r*", ms=14, label="best")
-        _mark_failed(ax, [(r["epsilon0"], r["phi_deg"]) for r in rows if r["failed"]])
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="upper right")
-        note = "; grey: net drag" if key == "efficiency" else ""
-        ax.set_title(f"sinusoidal baseline: {label}{note}")
-        fig.tight_layout()
-        fig.savefig(fig_dir / f"{key}.png", dpi=120)
-        plt.close(fig)
 
 
 def calibrate(baseline_dir: str | Path) -> dict[str, float]:

@@ -7,7 +7,6 @@ import logging
 import os
 import pickle
 from dataclasses import asdict, replace
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -186,7 +185,9 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
             from aptrl.solvers.fsi import REVISION
 
             key = hashlib.sha256(repr((asdict(self.config), self.periodic_cycles, REVISION)).encode()).hexdigest()[:16]
-            cache = Path(os.environ.get("APTRL_CACHE_DIR", Path.home() / ".cache" / "aptrl"))
+            from aptrl.cache import cache_dir
+
+            cache = cache_dir()
             path = cache / f"finray_periodic_{key}.pkl"
             if path.exists():
                 self._initial_state = pickle.loads(path.read_bytes())

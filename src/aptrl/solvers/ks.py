@@ -63,6 +63,9 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numba import njit
 
+from aptrl.cache import cache_dir as default_cache_dir
+from aptrl.solvers.errors import SimulationDiverged
+
 __all__ = [
     "ACTION_BOUND",
     "ACTUATOR_FRACTIONS",
@@ -93,21 +96,6 @@ _HALO = 4  # the widest stencil (u_xxxx) reaches 4 points to each side
 # Bumped whenever the scheme changes, so that cached start-state banks made with an
 # older scheme are not reused.
 _SCHEME_VERSION = 1
-
-
-class SimulationDiverged(RuntimeError):
-    """The KS state became non-finite; ``rows`` lists the affected batch rows.
-
-    With the paper's dt and bounded actions this does not happen; it guards against
-    parameter choices (a larger dt, a finer grid) outside RK4's stability region.
-    """
-
-    def __init__(self, rows: np.ndarray) -> None:
-        self.rows = np.asarray(rows)
-        super().__init__(
-            f"KS state became non-finite (NaN/inf) in batch row(s) {self.rows.tolist()}; "
-            "dt is probably outside the RK4 stability limit of the grid"
-        )
 
 
 class ControlStep(NamedTuple):
@@ -434,7 +422,8 @@ class KSSolver:
         u_next, dissipation, power = advance(u2, f, self.dx, self.dt, self.steps_per_control)
         bad = ~np.isfinite(u_next).all(axis=1)
         if bad.any():
-            raise SimulationDiverged(np.flatnonzero(bad))
+            raise SimulationDiverged(None, "nan", rows=np.flatnonzero(bad),
+                                     hint="dt is probably outside the RK4 stability limit of the grid")
         if single:
             return ControlStep(u_next[0], float(dissipation[0]), float(power[0]))
         return ControlStep(u_next, dissipation, power)
@@ -480,11 +469,6 @@ class KSSolver:
 # ---------------------------------------------------------------------------------------
 # Start states on the chaotic attractor
 # ---------------------------------------------------------------------------------------
-
-
-def _cache_dir() -> Path:
-    env = os.environ.get("APTRL_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "aptrl"
 
 
 def attractor_bank(
@@ -535,7 +519,7 @@ def attractor_bank(
         f"burn{burn_steps}-window{window_steps}"
     )
     key = hashlib.sha256(params.encode()).hexdigest()[:16]
-    directory = Path(cache_dir) if cache_dir is not None else _cache_dir()
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = directory / f"ks_bank_{key}.npz"
     states = _read_bank(path, params)
     if states is not None:
