@@ -272,3 +272,28 @@ def test_sinusoid_offsets_at_the_numerical_steps():
     omega, dt, n = 2 * math.pi * env.config.motion.frequency, env.config.dt, env.n
     assert np.allclose(c.offset(env, 0), [0.002 * math.sin(math.radians(45))])
     assert np.allclose(c.offset(env, 2), 0.002 * np.sin(omega * (n + np.arange(1, n + 1)) * dt + math.radians(45)))
+
+
+def test_trajectory_figure_has_the_papers_tsne_map(finray_run, tmp_path, monkeypatch):
+    run = load_run(finray_run)
+    x, index, eta = fa.trajectory_matrix(run)
+    xy = fa.tsne_embedding(x)
+    assert xy.shape == (len(index), 2) and np.allclose(fa.tsne_embedding(x), xy)  # seeded: reproducible
+    fig = _figure_of(monkeypatch, lambda: fa.trajectory_figure(run, tmp_path / "t.png", data=(x, index, eta)))
+    top_pca, top_tsne, gs_panel, lf_panel, eta_panel = fig.axes[1], fig.axes[2], fig.axes[3], fig.axes[4], fig.axes[5]
+    # PCA stays beside the t-SNE map
+    _, proj = fa.principal_components(x)
+    assert np.allclose(top_pca.collections[0].get_offsets(), proj[:, :2])
+    # 12d: the map coloured by reward stage; 12e-g: by the order chosen, over contours of r_GS, r_LF, eta
+    stages = fa.eval_stages(run)
+    legend = [t.get_text() for t in top_tsne.get_legend().get_texts()]
+    assert legend == list(dict.fromkeys(stages[int(i)] for i in index))
+    for panel, name in ((gs_panel, "r_GS"), (lf_panel, "r_LF"), (eta_panel, "efficiency eta")):
+        assert name in panel.get_title()
+        dots = panel.collections[-1]
+        assert np.allclose(dots.get_offsets(), xy) and np.array_equal(dots.get_array(), np.arange(len(index)))
+    contours = dict(fa.tsne_contours(run, index, eta))
+    gs = np.array([run.evals["test_return_gs"][list(run.evals["eval_index"]).index(i)] for i in index])
+    assert np.allclose(contours["r_GS"], (gs - gs.min()) / (gs.max() - gs.min()))
+    with pytest.raises(ValueError, match="at least three"):
+        fa.tsne_embedding(x[:2])

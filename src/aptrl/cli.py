@@ -157,6 +157,19 @@ def cmd_calibrate(argv: list[str]) -> int:
     return 0
 
 
+def _train_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """Today's defaults of ``aptrl train`` for a run's algorithm (to reconstruct its command)."""
+    from aptrl.agents import ALGOS, config_class
+    from aptrl.config import to_dict
+    from aptrl.training.config import TrainConfig
+
+    defaults = to_dict(TrainConfig())
+    algo = str(config.get("algo", "sac"))
+    if algo in ALGOS:
+        defaults["agent"] = to_dict(config_class(algo)())
+    return dict(defaults)
+
+
 def cmd_report(argv: list[str]) -> int:
     from pathlib import Path
 
@@ -165,15 +178,37 @@ def cmd_report(argv: list[str]) -> int:
     p = argparse.ArgumentParser(
         prog="aptrl report",
         description="Figures from run folders: learning curve and telemetry into each RUN_DIR/figures/, "
-        "and with several runs a comparison of their learning curves (vs interactions and wall time).",
+        "and with several runs a comparison of their learning curves (vs interactions and wall time). "
+        "--html writes one page with the figures, the key numbers, the seed groups, the configs and the "
+        "commands.",
     )
     p.add_argument("runs", nargs="+", help="run folders")
     p.add_argument("--out", help="comparison figure path (default: first run's figures/compare.png)")
     p.add_argument("--baseline", help="a baseline folder (aptrl baseline): fin-ray figures compare with its best cases")
+    p.add_argument("--html", nargs="?", const="", default=None, metavar="PAGE",
+                   help="also write an HTML page (default PAGE: report.html in the first run's folder)")
+    p.add_argument("--group-by", help="comma-separated config fields that form the seed groups, e.g. algo,strategy "
+                   "(default: runs whose configs differ only in the seed)")
+    p.add_argument("--target", type=float, help="target test return for the time-to-target numbers (default: per env "
+                   "and reward, the highest return every compared run reaches)")
+    p.add_argument("--embed", action="store_true", help="put the figures into the page (one file that travels alone)")
+    p.add_argument("--title", default="", help="the page's title")
     args = p.parse_args(argv)
+    if args.html is None and (args.group_by or args.target is not None or args.embed or args.title):
+        p.error("--group-by, --target, --embed and --title belong to --html")
+    group_by = [g.strip() for g in args.group_by.split(",") if g.strip()] if args.group_by else None
+    if args.group_by is not None and not group_by:
+        p.error(f"--group-by names no field: {args.group_by!r}")
     try:
-        for path in report(args.runs, Path(args.out) if args.out else None, args.baseline):
-            print(path)
+        if args.html is not None:
+            from aptrl.analysis.report import html_report
+
+            page = html_report(args.runs, Path(args.html) if args.html else None, args.baseline, group_by,
+                               args.target, _train_defaults, args.embed, args.title)
+            print(page)
+        else:
+            for path in report(args.runs, Path(args.out) if args.out else None, args.baseline):
+                print(path)
     except (FileNotFoundError, ValueError) as exc:
         print(f"aptrl report: error: {exc}", file=sys.stderr)
         return 2
@@ -228,7 +263,7 @@ COMMANDS = {
     "resume": (cmd_resume, "continue an interrupted run from its checkpoint"),
     "baseline": (cmd_baseline, "the sinusoidal-offset grid search on the fin ray"),
     "calibrate": (cmd_calibrate, "r_GS constants from a baseline"),
-    "report": (cmd_report, "figures from run folders"),
+    "report": (cmd_report, "figures and an HTML page from run folders"),
     "replay": (cmd_replay, "re-run a fin-ray test episode: vorticity and ray shapes"),
 }
 

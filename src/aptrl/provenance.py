@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -41,4 +42,5 @@ def provenance() -> dict[str, Any]:
         "numpy": numpy.__version__,
         "host": platform.node(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "argv": list(sys.argv),  # the command that made the result (``aptrl report`` shows it)
     }

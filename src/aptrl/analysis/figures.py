@@ -99,8 +99,10 @@ def report(paths: Sequence[str | Path], out: Path | None = None, baseline: str |
     """Figures of each run into its ``figures/``; with several runs, a comparison into ``out``
     (default: the first run's ``figures/compare.png``). Fin-ray runs also get the paper's
     control, reward-stage and trajectory figures (:mod:`aptrl.analysis.finray`), compared
-    with the best sinusoids of the ``baseline`` folder when one is given."""
+    with the best sinusoids of the ``baseline`` folder when one is given; KS runs with
+    stored test episodes the space-time figure (:mod:`aptrl.analysis.ks`)."""
     from aptrl.analysis.finray import finray_figures, read_baseline
+    from aptrl.analysis.ks import ks_figures
 
     best = read_baseline(baseline) if baseline is not None else None
     runs = [load_run(p) for p in paths]
@@ -110,7 +112,11 @@ def report(paths: Sequence[str | Path], out: Path | None = None, baseline: str |
         written.append(compare_learning_curves([run], fig_dir / "learning_curve.png", title=run.label))
         written.append(telemetry(run, fig_dir / "telemetry.png"))
         written.extend(finray_figures(run, best))
+        written.extend(ks_figures(run))
     if len(runs) > 1:
         target = out or runs[0].path / "figures" / "compare.png"
-        written.append(compare_learning_curves(runs, target))
+        names = [r.label for r in runs]
+        if len(set(names)) < len(names):  # APT-2 five times says nothing: name the folders
+            names = [r.path.name for r in runs]
+        written.append(compare_learning_curves(runs, target, labels=names))
     return written

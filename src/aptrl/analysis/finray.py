@@ -7,9 +7,10 @@
   and the efficiency eta of the test episodes during training, solid where that reward
   was trained on, dashed where it only evaluates.
 - :func:`trajectory_figure`: the test trajectories in state-action space (paper figure
-  12 c-d): weights of the leading principal components per reward stage and the
-  trajectories projected on the first two, coloured by eta. The paper embeds them with
-  t-SNE; a linear projection keeps the figure reproducible and free of extra packages.
+  12 c-h): weights of the leading principal components per reward stage, the trajectories
+  projected on the first two, and the paper's t-SNE map (scikit-learn, the ``tsne`` extra)
+  coloured by reward stage and by the order the agent chose them over contours of r_GS,
+  r_LF and eta.
 
 Everything here reads ``eval.csv``, ``episodes/eval_*.npz`` and ``config.json`` of a run
 and ``best.json`` and ``trajectories/`` of a baseline (``aptrl baseline``).
@@ -311,14 +312,84 @@ def principal_components(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return var / var.sum(), (u * s)[:, :k]
 
 
+def tsne_embedding(x: np.ndarray, seed: int = 0) -> np.ndarray:
+    """The paper's 2-D t-SNE map of the trajectory rows of ``x`` (its figure 12d-h), with
+    scikit-learn (the ``tsne`` extra). The features are centred like the principal
+    components' (:func:`principal_components`); the perplexity is the usual 30 where there
+    are enough trajectories and a third of them otherwise (it must stay below their number);
+    the PCA start and a fixed seed make the map reproducible."""
+    try:
+        from sklearn.manifold import TSNE
+    except ImportError as exc:
+        raise RuntimeError("the t-SNE map needs scikit-learn: pip install 'aptrl[tsne]'") from exc
+    n = x.shape[0]
+    if n < 3:
+        raise ValueError(f"need at least three trajectories for a t-SNE map, got {n}")
+    centred = np.asarray(x, dtype=np.float64) - np.asarray(x, dtype=np.float64).mean(axis=0)
+    perplexity = float(min(30.0, max(1.0, (n - 1) / 3.0)))
+    tsne = TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed)
+    return np.asarray(tsne.fit_transform(centred))
+
+
+def _by_index(run: Run, column: str, index: np.ndarray) -> np.ndarray:
+    """``eval.csv``'s ``column`` at the evaluations ``index`` (NaN where it has no row)."""
+    ev = run.evals
+    if column not in ev or "eval_index" not in ev:
+        return np.full(len(index), np.nan)
+    lookup = {int(i): float(v) for i, v in zip(ev["eval_index"], ev[column], strict=True)}
+    return np.array([lookup.get(int(i), np.nan) for i in index])
+
+
+def tsne_contours(run: Run, index: np.ndarray, eta: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The quantities the t-SNE panels are contoured by, normalised to [0, 1] over the run:
+    the returns of r_GS and r_LF of each trajectory's evaluation where ``eval.csv`` has them
+    (else the run's own test return) and the trajectory's efficiency eta."""
+    out = [(label, _normalise(_by_index(run, col, index)))
+           for col, label in (("test_return_gs", "r_GS"), ("test_return_lf", "r_LF")) if col in run.evals]
+    if not out:
+        out.append(("test return", _normalise(_by_index(run, "test_return", index))))
+    out.append(("efficiency eta", _normalise(np.asarray(eta, dtype=float))))
+    return out
+
+
+def _contour_panel(ax: Any, fig: Any, xy: np.ndarray, value: np.ndarray, order: np.ndarray, title: str) -> Any:
+    """Filled contour of ``value`` over the embedded points (linear on their Delaunay
+    triangles; truncated to the upper half of the range, the paper's 'high reward regions')
+    and the points coloured by the order in which the agent chose them."""
+    import matplotlib.tri as mtri
+
+    ok = np.isfinite(value)
+    if ok.sum() >= 3 and np.ptp(xy[ok], axis=0).min() > 0:
+        try:
+            tri = mtri.Triangulation(xy[ok, 0], xy[ok, 1])
+            cs = ax.tricontourf(tri, value[ok], levels=np.linspace(0.5, 1.0, 11), cmap="YlOrRd", extend="neither")
+            fig.colorbar(cs, ax=ax, label=f"normalised {title}")
+        except (ValueError, RuntimeError):  # collinear points: no triangles to contour
+            pass
+    points = ax.scatter(xy[:, 0], xy[:, 1], c=order, cmap="viridis", s=36, edgecolors="k", zorder=3)
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    pad = 0.08 * np.maximum(hi - lo, 1e-9)  # the outermost points sit on the contour's hull: keep them inside
+    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+    ax.set_title(f"t-SNE, contour: {title} (upper half of its range)", fontsize=9)
+    ax.set_xlabel("t-SNE 1")
+    ax.set_ylabel("t-SNE 2")
+    return points
+
+
 def trajectory_figure(run: Run, out: Path, n_components: int = 45,
                       data: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Path:
-    """Paper figure 12 (c-d): weights of the leading principal components of the test
-    trajectories of each reward stage (log scale, as the paper's), and all of them projected
-    on the first two. k trajectories of a stage span at most k - 1 directions, so the
-    weights say something only with many evaluations per stage (the paper's 45 components
-    need 46); stages with fewer than three are left out of the weights panel. ``data``:
-    :func:`trajectory_matrix` of the run, when the caller has it already."""
+    """Paper figure 12 (c-h). Top: weights of the leading principal components of the test
+    trajectories of each reward stage (log scale, as the paper's), all trajectories
+    projected on the first two principal axes (coloured by eta; a linear map, kept beside
+    the t-SNE one), and the t-SNE map coloured by reward stage over a contour of eta
+    (12d). Bottom: the t-SNE map with the trajectories coloured by the order in which the
+    agent chose them, over contours of r_GS, r_LF and eta (12e-g). k trajectories of a
+    stage span at most k - 1 directions, so the weights say something only with many
+    evaluations per stage (the paper's 45 components need 46); stages with fewer than three
+    are left out of the weights panel. Without scikit-learn (or with fewer than three
+    trajectories) the t-SNE panels say so. ``data``: :func:`trajectory_matrix` of the run,
+    when the caller has it already."""
     plt = pyplot()
     x, index, eta = data if data is not None else trajectory_matrix(run)
     weights, proj = principal_components(x)
@@ -326,37 +397,67 @@ def trajectory_figure(run: Run, out: Path, n_components: int = 45,
     # no stage column: one group; otherwise an episode file without its eval.csv row (an
     # interrupted run) belongs to no group
     labels = np.array([stages.get(int(i), "") if stages else "all" for i in index])
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
+    contours = tsne_contours(run, index, eta)
+    fig, axes = plt.subplots(2, 3, figsize=(17, 10), layout="constrained")  # room for the colour bars
+    top, bottom = axes[0], axes[1]
     for stage in dict.fromkeys(labels):  # in order of appearance
         mask = labels == stage
         if stage and mask.sum() >= 3:
             w, _ = principal_components(x[mask])
             m = min(n_components, len(w))
-            axes[0].plot(np.arange(1, m + 1), w[:m], marker=".", label=f"{stage} ({int(mask.sum())} trajectories)")
-    axes[0].set_yscale("log")
-    if not axes[0].lines:
-        axes[0].text(0.5, 0.5, "fewer than 3 test trajectories per stage", ha="center", va="center",
-                     transform=axes[0].transAxes)
+            top[0].plot(np.arange(1, m + 1), w[:m], marker=".", label=f"{stage} ({int(mask.sum())} trajectories)")
+    top[0].set_yscale("log")
+    if not top[0].lines:
+        top[0].text(0.5, 0.5, "fewer than 3 test trajectories per stage", ha="center", va="center",
+                    transform=top[0].transAxes)
     from matplotlib.ticker import MaxNLocator
 
-    axes[0].xaxis.set_major_locator(MaxNLocator(integer=True))
-    axes[0].set_xlabel("principal component")
-    axes[0].set_ylabel("fraction of variance")
-    if axes[0].lines:
-        axes[0].legend(fontsize=8)
-    points = axes[1].scatter(proj[:, 0], proj[:, 1] if proj.shape[1] > 1 else np.zeros(len(proj)),
-                             c=eta, cmap="viridis", s=40, edgecolors="k")
+    top[0].xaxis.set_major_locator(MaxNLocator(integer=True))
+    top[0].set_xlabel("principal component")
+    top[0].set_ylabel("fraction of variance")
+    top[0].set_title("principal components per reward stage (12c)", fontsize=9)
+    if top[0].lines:
+        top[0].legend(fontsize=8)
+    py = proj[:, 1] if proj.shape[1] > 1 else np.zeros(len(proj))
+    points = top[1].scatter(proj[:, 0], py, c=eta, cmap="viridis", s=40, edgecolors="k")
     for j in range(len(index)):
-        axes[1].annotate(str(index[j]), (proj[j, 0], proj[j, 1] if proj.shape[1] > 1 else 0.0), fontsize=7,
-                         xytext=(3, 3), textcoords="offset points")
-    fig.colorbar(points, ax=axes[1], label="efficiency eta")
-    axes[1].set_xlabel(f"PC 1 ({weights[0]:.0%})")
-    axes[1].set_ylabel(f"PC 2 ({weights[1]:.0%})" if len(weights) > 1 else "PC 2")
-    axes[1].set_title("test trajectories (numbers: evaluation index)", fontsize=10)
-    for a in axes:
+        top[1].annotate(str(index[j]), (proj[j, 0], py[j]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    fig.colorbar(points, ax=top[1], label="efficiency eta")
+    top[1].set_xlabel(f"PC 1 ({weights[0]:.0%})")
+    top[1].set_ylabel(f"PC 2 ({weights[1]:.0%})" if len(weights) > 1 else "PC 2")
+    top[1].set_title("PCA projection (numbers: evaluation index)", fontsize=9)
+    try:
+        xy: np.ndarray | None = tsne_embedding(x)
+        why = ""
+    except (RuntimeError, ValueError) as exc:
+        xy, why = None, str(exc)
+    if xy is None:
+        for ax in [top[2], *bottom]:
+            ax.text(0.5, 0.5, why, ha="center", va="center", wrap=True, transform=ax.transAxes, fontsize=9)
+            ax.set_axis_off()
+    else:
+        eta_norm = contours[-1][1]
+        _contour_panel(top[2], fig, xy, eta_norm, np.arange(len(index)), "efficiency eta")
+        top[2].collections[-1].remove()  # 12d colours the points by stage instead of by order
+        for k, stage in enumerate(dict.fromkeys(labels)):
+            mask = labels == stage
+            top[2].scatter(xy[mask, 0], xy[mask, 1], color=f"C{k}", s=40, edgecolors="k", zorder=3,
+                           label=stage or "(no eval.csv row)")
+        top[2].legend(fontsize=8, title="reward stage")
+        top[2].set_title("t-SNE map by reward stage, contour: eta (12d)", fontsize=9)
+        order = None
+        for ax, (name, value) in zip(bottom, contours, strict=False):
+            order = _contour_panel(ax, fig, xy, value, np.arange(len(index)), name)
+        for ax in bottom[len(contours):]:
+            ax.set_axis_off()
+        if order is not None:
+            bar = fig.colorbar(order, ax=list(bottom), label="order chosen (k-th test trajectory)",
+                               location="bottom", fraction=0.04, aspect=60)
+            bar.ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    for a in [top[0], top[1]]:
         a.grid(alpha=0.3)
-    fig.suptitle(f"{run.label}: test trajectories in state-action space")
-    return save_figure(fig, out)
+    fig.suptitle(f"{run.label}: test trajectories in state-action space ({len(index)} trajectories)")
+    return save_figure(fig, out, tight=False)
 
 
 def finray_figures(run: Run, baseline: Baseline | None = None) -> list[Path]:
