@@ -208,6 +208,11 @@ def test_command_reconstructed_against_defaults(three_runs):
     assert how == "reconstructed" and cmd.startswith("aptrl train aptrl/Target-v0 ")
     assert "--interactions 400" in cmd and "--seed" not in cmd and "--agent.lr-actor" not in cmd
     assert "--agent.hidden '[16, 16]'" in cmd and "--eval.every 100" not in cmd
+    # a mapping-valued field is one option (as the command line takes it), a section is dotted
+    cmd, _ = command_of(run, lambda cfg: {**cfg, "env_kwargs": {}, "eval": {"every": 1, "episodes": 1}})
+    assert "--env-kwargs '{}'" not in cmd and "--eval.every 100" in cmd
+    run.config["env_kwargs"] = {"n": 32}
+    assert "--env-kwargs '{\"n\": 32}'" in command_of(run, lambda cfg: {**cfg, "env_kwargs": {}})[0]
 
 
 def test_finray_key_numbers_against_the_baseline(tmp_path):
@@ -227,7 +232,8 @@ def test_finray_key_numbers_against_the_baseline(tmp_path):
     assert row["final_return"] == 2.0 and row["final_at"] == 200
     assert row["thrust_final"] == 150.0 and np.isclose(row["thrust_final_vs"], 150 / 125 - 1)
     assert row["eta_best"] == 0.2 and np.isclose(row["eta_best_vs"], 0.2 / 0.4 - 1)
-    assert row["best_return"] == 9.0  # the best return is the best reported, diverged or not
+    assert row["best_return"] == 2.0 and row["best_at"] == 200  # the diverged evaluation's 9 counts nowhere
+    assert G.time_to_target(run, 5.0)[0] != G.time_to_target(run, 5.0)[0]  # NaN: only the diverged one got there
 
 
 def test_report_command_html(three_runs, tmp_path, capsys):

@@ -456,7 +456,8 @@ def trajectory_figure(run: Run, out: Path, n_components: int = 45,
             bar.ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     for a in [top[0], top[1]]:
         a.grid(alpha=0.3)
-    fig.suptitle(f"{run.label}: test trajectories in state-action space ({len(index)} trajectories)")
+    few = "; with so few, the t-SNE map shows little beyond their order" if len(index) < 10 else ""
+    fig.suptitle(f"{run.label}: test trajectories in state-action space ({len(index)} trajectories{few})")
     return save_figure(fig, out, tight=False)
 
 

@@ -95,14 +95,16 @@ def group_runs(runs: Sequence[Run], group_by: Sequence[str] | None = None) -> li
 
 
 def curve(run: Run, x: str = "interactions") -> tuple[np.ndarray, np.ndarray]:
-    """A run's test return against ``interactions`` or ``wall_time``, sorted, failed
-    evaluations (no finite return) left out."""
+    """A run's test return against ``interactions`` or ``wall_time``, sorted; evaluations
+    without a finite return or whose test episodes diverged are left out."""
     ev = run.evals
     if not ev or x not in ev or "test_return" not in ev:
         return np.zeros(0), np.zeros(0)
     order = np.argsort(ev[x], kind="stable")
     xs, ys = np.asarray(ev[x], dtype=float)[order], np.asarray(ev["test_return"], dtype=float)[order]
     ok = np.isfinite(xs) & np.isfinite(ys)
+    if "test_failed" in ev:  # a diverged test episode's return is that of a cut-short episode
+        ok &= ~(np.asarray(ev["test_failed"], dtype=float)[order] > 0)
     return xs[ok], ys[ok]
 
 
@@ -147,25 +149,27 @@ def aggregate(group: Group, x: str = "interactions", points: int = 200) -> dict[
 
 def time_to_target(run: Run, target: float) -> tuple[float, float]:
     """(interactions, wall time) of the first evaluation whose test return reaches
-    ``target``; NaN for both when none does."""
-    ev = run.evals
-    if not ev or "test_return" not in ev:
-        return math.nan, math.nan
-    order = np.argsort(ev["interactions"], kind="stable")
-    y = np.asarray(ev["test_return"], dtype=float)[order]
-    hit = np.flatnonzero(np.isfinite(y) & (y >= target))
+    ``target`` (diverged evaluations do not count); NaN for both when none does."""
+    x, y = curve(run, "interactions")
+    hit = np.flatnonzero(y >= target)
     if not hit.size:
         return math.nan, math.nan
-    k = order[hit[0]]
-    return float(ev["interactions"][k]), float(ev["wall_time"][k])
+    at = float(x[hit[0]])
+    ev = run.evals
+    k = int(np.flatnonzero(np.asarray(ev["interactions"], dtype=float) == at)[0])
+    return at, float(ev["wall_time"][k])
 
 
 def return_family(run: Run) -> tuple[str, str]:
-    """Runs whose test returns can be compared: same env and same reward (a thrust return and
-    a GSLF return are different quantities)."""
+    """Runs whose test returns can be compared: same env, same reward and same reward
+    constants (a thrust return and a GSLF return are different quantities, and so are two
+    r_GS returns with other constants)."""
     cfg = run.config
-    reward = cfg.get("reward") or cfg.get("env_kwargs", {}).get("reward") or ""
-    return str(cfg.get("env", "?")), str(reward)
+    reward = str(cfg.get("reward") or cfg.get("env_kwargs", {}).get("reward") or "")
+    constants = cfg.get("reward_constants") or cfg.get("env_kwargs", {}).get("reward_constants")
+    if constants:  # r_GS with other constants is another scale
+        reward += " " + json.dumps(constants, sort_keys=True)
+    return str(cfg.get("env", "?")), reward
 
 
 def default_targets(runs: Sequence[Run]) -> dict[tuple[str, str], float]:

@@ -129,9 +129,9 @@ def spacetime_figure(run: Run, out: Path, eval_index: int | None = None, episode
         ax.set_xlabel("x")
         ax.set_ylabel("t")
     steps_t = d.t[1:]
-    axes[3].plot(steps_t, d.dissipation_free, color="0.4", label=f"uncontrolled (sum {d.dissipation_free.sum():.0f})")
-    axes[3].plot(steps_t, d.dissipation, color="C0", label=f"controlled (sum {d.dissipation.sum():.0f})")
-    axes[3].plot(steps_t, d.power, color="C1", lw=0.8, label=f"input power <u f>, controlled (sum {d.power.sum():.0f})")
+    axes[3].plot(steps_t, d.dissipation_free, color="0.4", label=f"uncontrolled (sum {d.dissipation_free.sum():.4g})")
+    axes[3].plot(steps_t, d.dissipation, color="C0", label=f"controlled (sum {d.dissipation.sum():.4g})")
+    axes[3].plot(steps_t, d.power, color="C1", lw=0.8, label=f"input power <u f>, controlled (sum {d.power.sum():.3g})")
     axes[3].set_xlabel("t")
     axes[3].set_ylabel("dissipation <u_xx^2 + u_x^2> per control step")
     axes[3].legend(fontsize=8)

@@ -30,6 +30,7 @@ import numpy as np
 from aptrl.analysis.groups import (
     SEED_FIELDS,
     Group,
+    curve,
     default_targets,
     differing_fields,
     flatten,
@@ -80,10 +81,10 @@ def key_numbers(run: Run, target: float, baseline: Any = None) -> dict[str, Any]
                            "evaluations": len(ev.get("interactions", ()))}
     last = _last_ok(run)
     if last is not None:
-        y = np.asarray(ev["test_return"], dtype=float)
-        best = int(np.nanargmax(y))
-        row.update(final_return=float(y[last]), final_at=int(ev["interactions"][last]),
-                   best_return=float(y[best]), best_at=int(ev["interactions"][best]))
+        x, y = curve(run)
+        best = int(np.argmax(y))
+        row.update(final_return=float(ev["test_return"][last]), final_at=int(ev["interactions"][last]),
+                   best_return=float(y[best]), best_at=int(x[best]))
     row["target"] = target
     row["target_interactions"], row["target_wall_time"] = time_to_target(run, target)
     if is_finray(run) and last is not None:
@@ -116,8 +117,9 @@ def command_of(run: Run, defaults: Callable[[dict[str, Any]], dict[str, Any]] | 
     cfg = dict(run.config)
     env = str(cfg.pop("env", "?"))
     cfg.pop("env_info", None)
-    flat = flatten(cfg)
-    base = flatten(defaults(run.config)) if defaults is not None else {}
+    base_tree = defaults(run.config) if defaults is not None else None
+    flat = _options(cfg, base_tree)
+    base = _options(base_tree, base_tree) if base_tree is not None else {}
     words = ["aptrl", "train", env]
     for key, value in flat.items():
         if key in base and base[key] == value:
@@ -128,6 +130,22 @@ def command_of(run: Run, defaults: Callable[[dict[str, Any]], dict[str, Any]] | 
             str(value).lower() if isinstance(value, bool) else str(value))
         words += ["--" + key.replace("_", "-"), shown]
     return shlex.join(words), "reconstructed"
+
+
+def _options(cfg: dict[str, Any], defaults: dict[str, Any] | None, prefix: str = "") -> dict[str, Any]:
+    """Config values by command-line option name: nested sections (``eval``, ``agent``)
+    become dotted names, while a field whose value is a mapping itself (``env_kwargs``,
+    ``reward_constants``: empty mappings by default) stays one option. Without defaults
+    every mapping is taken for a section."""
+    out: dict[str, Any] = {}
+    for key, value in cfg.items():
+        sub = None if defaults is None else defaults.get(key)
+        section = isinstance(value, dict) and value and (defaults is None or (isinstance(sub, dict) and sub))
+        if section:
+            out.update(_options(value, sub if isinstance(sub, dict) else None, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
 
 
 def _rel(target: Path, page: Path) -> str:
@@ -198,19 +216,44 @@ def _key_table(rows: list[dict[str, Any]], has_finray: bool, has_baseline: bool)
     return "\n".join(out)
 
 
-def _group_table(rows: list[dict[str, Any]]) -> str:
+def _group_table(rows: list[dict[str, Any]], groups: Sequence[Group], page: Path) -> str:
     head = ["group", "runs", "env, reward", "target return", "reached", "interactions to target: mean (min-max)",
             "wall time to target [s]: mean (min-max)"]
     out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
-    for r in rows:
+    for r, g in zip(rows, groups, strict=True):
         fam = ", ".join(x for x in r["family"] if x)
+        members = ", ".join(f"<a href='{html.escape(_rel(run.path / 'config.json', page))}'>"
+                            f"{html.escape(run.path.name)}</a>" for run in g.runs)
         out.append(
-            f'<tr><td class="l">{html.escape(r["group"])}</td><td>{r["runs"]}</td><td class="l">{html.escape(fam)}</td>'
+            f'<tr><td class="l">{html.escape(r["group"])}</td><td class="l">{members}</td>'
+            f'<td class="l">{html.escape(fam)}</td>'
             f'<td>{_fmt(r["target"])}</td><td>{r["reached"]} of {r["runs"]}</td>'
-            f'<td>{_fmt(r["interactions_mean"])} ({_fmt(r["interactions_min"])}-{_fmt(r["interactions_max"])})</td>'
-            f'<td>{_fmt(r["wall_time_mean"])} ({_fmt(r["wall_time_min"])}-{_fmt(r["wall_time_max"])})</td></tr>')
+            f'<td>{_spread(r, "interactions")}</td><td>{_spread(r, "wall_time")}</td></tr>')
     out.append("</table>")
     return "\n".join(out)
+
+
+def _spread(row: dict[str, Any], key: str) -> str:
+    """``mean (min-max)`` of a target-table entry; a dash where no run reached the target."""
+    if not math.isfinite(row[f"{key}_mean"]):
+        return "\u2013"
+    if row["reached"] == 1:
+        return _fmt(row[f"{key}_mean"])
+    return f"{_fmt(row[f'{key}_mean'])} ({_fmt(row[f'{key}_min'])}-{_fmt(row[f'{key}_max'])})"
+
+
+def _missing_figures(run: Run) -> list[str]:
+    """What a run folder lacks for the figures it could have (said on the page, not skipped silently)."""
+    from aptrl.analysis.finray import episode_files, is_finray
+    from aptrl.analysis.ks import is_ks
+
+    if episode_files(run):
+        return []
+    if is_ks(run):
+        return ["no stored test episodes (episodes/eval_*.npz): no KS space-time figure"]
+    if is_finray(run):
+        return ["no stored test episodes (episodes/eval_*.npz): no control or trajectory figures"]
+    return []
 
 
 def _config_table(runs: Sequence[Run], fields: list[str]) -> str:
@@ -272,7 +315,8 @@ def html_report(
              "<a href='#configs'>Configs</a><a href='#commands'>Commands</a></nav>",
              "<h2 id='numbers'>Key numbers</h2>", _key_table(rows, has_finray, best is not None)]
     notes = ["<b>final</b>: the last evaluation whose test episodes did not diverge; <b>best</b>: the highest "
-             "mean test return over the evaluations.",
+             "mean test return over those evaluations (diverged ones count nowhere: their return is that of a "
+             "cut-short episode); \u2013: every evaluation diverged.",
              "<b>target</b>: " + (f"{target:g}, given" if target is not None else
                                   "per env and reward, the highest test return that every compared run reaches "
                                   "(the smallest of their best returns)")
@@ -296,11 +340,7 @@ def html_report(
     parts.append(f"<p class='note'>Runs are grouped by {html.escape(by)}. Mean with a 95 % percentile-bootstrap "
                  "interval over the group's runs (resampled with replacement), over the span all of them cover; "
                  "with few seeds the interval is rough.</p>")
-    parts.append(_group_table(group_rows))
-    parts.append("<table><tr><th>group</th><th>runs</th></tr>" + "".join(
-        f"<tr><td class='l'>{html.escape(g.label)}</td><td class='l'>"
-        + ", ".join(f"<a href='{html.escape(_rel(r.path / 'config.json', page))}'>{html.escape(r.path.name)}</a>"
-                    for r in g.runs) + "</td></tr>" for g in groups) + "</table>")
+    parts.append(_group_table(group_rows, groups, page))
 
     parts.append("<h2 id='figures'>Figures</h2>")
     if group_fig is not None:
@@ -314,6 +354,7 @@ def html_report(
         parts.append(f"<h3>{html.escape(run.path.name)} ({html.escape(run.label)})</h3>")
         if not figs:
             parts.append("<p>No figures.</p>")
+        parts.extend(f"<p class='note'>{html.escape(m)}</p>" for m in _missing_figures(run))
         parts.extend(_img(f, page, embed, f"{run.path.name}: {f.stem}") for f in figs)
 
     parts.append("<h2 id='configs'>Configs</h2>")
