@@ -207,6 +207,7 @@ def test_command_reconstructed_against_defaults(three_runs):
     cmd, how = command_of(run, lambda cfg: {**cfg, "seed": 0, "interactions": 1, "agent": {"lr_actor": 3e-4}})
     assert how == "reconstructed" and cmd.startswith("aptrl train aptrl/Target-v0 ")
     assert "--interactions 400" in cmd and "--seed" not in cmd and "--agent.lr-actor" not in cmd
+    assert "--reward" not in cmd  # None: not set
     assert "--agent.hidden '[16, 16]'" in cmd and "--eval.every 100" not in cmd
     # a mapping-valued field is one option (as the command line takes it), a section is dotted
     cmd, _ = command_of(run, lambda cfg: {**cfg, "env_kwargs": {}, "eval": {"every": 1, "episodes": 1}})

@@ -122,7 +122,7 @@ def command_of(run: Run, defaults: Callable[[dict[str, Any]], dict[str, Any]] | 
     base = _options(base_tree, base_tree) if base_tree is not None else {}
     words = ["aptrl", "train", env]
     for key, value in flat.items():
-        if key in base and base[key] == value:
+        if value is None or (key in base and base[key] == value):  # None: unset, no option spells it
             continue
         if key in base and isinstance(value, list) and list(base[key] or []) == value:
             continue
