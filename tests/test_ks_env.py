@@ -105,7 +105,7 @@ def test_non_finite_state_raises_simulation_diverged(env):
 
 
 def test_uncontrolled_episodes_truncate_at_400_with_the_reference_return():
-    # REFERENCE.md section 4: about -470 over 400 uncontrolled steps from attractor states.
+    # docs/physics.md, "Reference measurements": about -470 over 400 uncontrolled steps from attractor states.
     returns = []
     for start in (0, 85, 170):
         env = gym.make("aptrl/KS-v0")

@@ -78,7 +78,7 @@ def test_steady_drag_at_re_20_is_positive_and_of_the_right_order():
 
 @pytest.mark.slow
 def test_re_100_mean_drag_and_strouhal_number():
-    """Liu, Zheng & Sung 1998; Kim, Kim & Choi 2001; Lai & Peskin 2000 (REFERENCE.md):
+    """Liu, Zheng & Sung 1998; Kim, Kim & Choi 2001; Lai & Peskin 2000 (docs/physics.md, "Validation values"):
     mean C_D 1.33-1.45, St 0.164-0.175 (C_L amplitude 0.30-0.34).
 
     D/24 cells in a uniform core (1.5 D upstream to 6 D downstream, +-2 D), stretched by

@@ -45,8 +45,8 @@ def test_derived_properties_match_reference_estimates() -> None:
     assert DEFAULT.bending_rigidity_hemitrich == pytest.approx(1e9 * 1e-12 / 12)
     assert DEFAULT.separation == pytest.approx(3e-4)
     assert DEFAULT.shear_stiffness == pytest.approx(5e8)
-    assert DEFAULT.lambda_L == pytest.approx(20.78, rel=1e-3)  # REFERENCE.md: ~ 20
-    assert DEFAULT.mass_ratio(1000.0) == pytest.approx(0.011)  # REFERENCE.md: ~ 0.01
+    assert DEFAULT.lambda_L == pytest.approx(20.78, rel=1e-3)  # docs/physics.md, "Bilaminar ray mechanics": ~ 20
+    assert DEFAULT.mass_ratio(1000.0) == pytest.approx(0.011)  # docs/physics.md: ~ 0.01
     # The fitted root closure: 2.26 at the defaults, the plain half-element value 2 when
     # the root layer is resolved or absent.
     assert BilaminarRay(DEFAULT, n_elements=40).clamp_weight == pytest.approx(2.265, abs=1e-3)

@@ -225,7 +225,7 @@ def regions(rows: list[dict[str, Any]], reference: dict[str, Any]) -> list[dict[
 
 
 def calibrate(baseline_dir: str | Path) -> dict[str, float]:
-    """Constants of r_GS from a finished baseline [derived, REFERENCE.md section 1].
+    """Constants of r_GS from a finished baseline [derived, docs/physics.md, "GSLF reward constants"].
 
     The derivation of r_GS (paper section 4.2.1) treats c1 as a typical episode total power
     and c2 as a typical episode total thrust; we take them from the most efficient

@@ -12,7 +12,7 @@ import gymnasium as gym
 def register_envs() -> None:
     """Register the package's environment ids (idempotent)."""
     specs = {
-        # 400 control steps of T = 0.25 (REFERENCE.md section 2, the authors' demo code).
+        # 400 control steps of T = 0.25 (docs/physics.md, "Kuramoto-Sivashinsky environment": the authors' demo code).
         "aptrl/KS-v0": ("aptrl.envs.ks:KSEnv", 400),
         # The env truncates itself after its N control steps (N depends on its arguments).
         "aptrl/FinRay-v0": ("aptrl.envs.finray:FinRayEnv", None),

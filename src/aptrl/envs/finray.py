@@ -33,7 +33,7 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
     boundary, geometrically nonlinear bilaminar ray, strong coupling).
 
     One episode (paper section 3.1) is ``cycles`` cycles of the prescribed motion
-    (default four: REFERENCE.md explains why, against the paper's "T = 8 s"), split into
+    (default four: docs/physics.md, "Episode length", explains why, against the paper's "T = 8 s"), split into
     N control steps of n = ``steps_per_control`` numerical steps (N = 80, n = 50 at the
     defaults: dt = 0.5 ms).
 

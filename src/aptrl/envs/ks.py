@@ -64,7 +64,7 @@ class KSEnv(gym.Env[np.ndarray, np.ndarray]):
     ``info["power"]`` (time mean of <u f>) are the two parts; they are listed in
     ``metadata["physics_keys"]`` so training code stores them with each transition and
     rewards can be recomputed. Uncontrolled (zero action) 400-step episodes return
-    -473 +- 9 (mean +- std over the 256 bank states; REFERENCE.md: about -470).
+    -473 +- 9 (mean +- std over the 256 bank states; docs/physics.md, "Reference measurements": about -470).
 
     ## Starting State
 

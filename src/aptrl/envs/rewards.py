@@ -15,7 +15,7 @@ Rewards (paper section 3.3-3.4 and 4.2):
 - ``lf``: r_LF;i = F_T,i - P_i (eq. ``rfine``, local fine-tuning);
 - ``gs``: r_GS;i = c3 (c1 F_T,i - c2 P_i) / (c1^2 + c1 P_i) + c4 (eq. ``rpre``, global search),
   with c1 a typical episode total power and c2 a typical episode total thrust
-  (REFERENCE.md: the paper's derivation; calibrate with ``aptrl calibrate``);
+  (docs/physics.md, "GSLF reward constants": the paper's derivation; calibrate with ``aptrl calibrate``);
 - ``efficiency_increment``: r_j = eta_j - eta_{j-1} with eta_j = sum_{i<=j} F_T,i / sum_{i<=j} P_i
   (eq. ``converting``; eta_0 := 0);
 - ``naive_ratio``: r_i = F_T,i / P_i (eq. ``def_eff:rubbish``). Unstable where |P_i| is

@@ -10,10 +10,10 @@ eqs. (18)-(20) in the order they appear in the text) is
 with a in [-0.5, 0.5]^4 held constant during a control step of duration T, and the
 discretisation the paper names: 64 grid points, second-order upwind convection,
 sixth-order central u_xx and u_xxxx, classical RK4 with dt = 0.001. A control step is
-250 RK4 steps (T = 0.25), the authors' demo code's value (REFERENCE.md section 2).
+250 RK4 steps (T = 0.25), the authors' demo code's value (docs/physics.md, "Kuramoto-Sivashinsky environment").
 
 Choices this module makes where the paper is silent (and where it departs from the
-authors' demo code, which REFERENCE.md section 2 documents):
+authors' demo code, which docs/physics.md, "Where the demo code departs from the paper", documents):
 
 * Convection is the advective form u * (du/dx)_upwind with the upwind side chosen by
   the sign of u at the node: (3 u_i - 4 u_{i-1} + u_{i-2}) / (2 dx) for u_i > 0 and the

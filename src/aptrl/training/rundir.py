@@ -1,6 +1,6 @@
 """Run folders: everything a training or baseline command produces, readable anywhere.
 
-Layout (DESIGN.md): ``config.json`` (resolved config, package version, git commit),
+Layout (docs/design.md, "Run folders"): ``config.json`` (resolved config, package version, git commit),
 ``metrics.csv`` (training telemetry), ``eval.csv`` (test return vs interactions vs wall
 time), ``status.json`` (running / finished / interrupted / failed), ``checkpoints/``,
 ``episodes/`` (test trajectories, ``.npz``), ``figures/``. Nothing in the folder refers to

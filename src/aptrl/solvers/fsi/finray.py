@@ -1,6 +1,6 @@
 r"""Geometrically nonlinear bilaminar fin ray: the structure side of the fin-ray FSI solver.
 
-Model (REFERENCE.md section 1, "Bilaminar ray mechanics"; Alben, Madden & Lauder 2007,
+Model (docs/physics.md, "Bilaminar ray mechanics"; Alben, Madden & Lauder 2007,
 J. R. Soc. Interface 4:243; Bodaghi et al. 2023, J. Fluid Mech.). Everything is 2-D and
 per unit span. Two thin, inextensible hemitrichs of bending rigidity B_h each sit a
 distance d apart on either side of the ray's mean line, joined by a soft intraray that
@@ -22,7 +22,7 @@ Energy. E = int_0^L [ 2 (B_h / 2) theta'^2 + (k / 2) u^2 ] ds = int [ B_h theta'
 
     dE = [2 B_h theta' dtheta]_0^L + int ( -2 B_h theta'' + k d u ) dtheta ds,
 
-gives the internal moment M(s) = 2 B_h theta'(s) + d int_s^L k u ds' (REFERENCE.md's
+gives the internal moment M(s) = 2 B_h theta'(s) + d int_s^L k u ds' (docs/physics.md's
 M(s)), with M' = 2 B_h theta'' - k d u and the free tip M(L) = 0. Unloaded, M' = 0, so
 M = 0 everywhere: the hemitrichs' bending moment is balanced by the couple of the
 opposite axial forces that the core shear builds up.
@@ -158,7 +158,7 @@ class BilaminarRayParams:
     """Dimensions and materials of the bilaminar ray (2-D: all stiffnesses per unit span).
 
     Bodaghi et al. 2023's values were not retrievable; the defaults are the order of
-    magnitude estimates of REFERENCE.md section 1, which give lambda L ~ 21 and a mass
+    magnitude estimates of docs/physics.md ("Bilaminar ray mechanics"), which give lambda L ~ 21 and a mass
     ratio ~ 0.011 against water.
 
     Attributes:

@@ -20,7 +20,7 @@ fluid. Both are compiled gather/scatter loops over the 3 x 3 stencils.
 Forcing: no slip through a strongly coupled Lagrangian force (the immersed-boundary
 projection idea of Taira & Colonius 2007, with the structure's linearised response as
 in Goza & Colonius 2017, J. Comput. Phys. 336:401). ``F`` is the force per unit length
-the BODY EXERTS ON THE FLUID (N/m per unit span; REFERENCE.md); the fluid force on the
+the BODY EXERTS ON THE FLUID (N/m per unit span; docs/physics.md, "Thrust, power..."); the fluid force on the
 body is ``-F``. For one time step, with ``u*`` the predicted velocity,
 
     u^{n+1} = P (u* + dt/rho S F),         J u^{n+1} = U_body^{n+1} = U_free - C F,

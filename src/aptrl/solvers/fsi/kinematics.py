@@ -6,7 +6,7 @@ The paper (section 2.1, "Fin-ray FSI environment") drives the root of the ray wi
     h(t)    = h0 sin(2 pi f t + pi / 2),            plunge, m                      (1b)
 
 with beta0 = 0.392, h0 = 0.25 (read as 0.25 L = 1 cm, which gives the paper's Strouhal
-number St = 2 h0 f / v = 0.4 at v = 10 cm/s; REFERENCE.md section 1) and f = 2 Hz.
+number St = 2 h0 f / v = 0.4 at v = 10 cm/s; docs/physics.md, "Fin-ray FSI environment") and f = 2 Hz.
 
 Conventions (shared with :mod:`aptrl.solvers.fsi.finray` and the fluid solver):
 

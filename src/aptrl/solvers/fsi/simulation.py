@@ -17,9 +17,9 @@ One numerical step (:meth:`FinRaySimulation.step`), from ``t`` to ``t + dt``:
    are repeated about the new load (a Newton iteration on the coupled step; needed
    after the impulsive start, rarely later); the last slip must be below ``max_slip``.
 6. **diagnostics** - thrust ``T = sum ds F_x``, power ``P = sum ds F . V`` (``F`` the force
-   per length the ray exerts on the fluid, per unit span; REFERENCE.md), blow-up checks.
+   per length the ray exerts on the fluid, per unit span; docs/physics.md, "Thrust, power..."), blow-up checks.
 
-Defaults and where they come from ([paper], [derived] as in REFERENCE.md): L = 4 cm,
+Defaults and where they come from ([paper], [derived] as in docs/physics.md): L = 4 cm,
 v = 10 cm/s, nu = 1.084e-6 m^2/s (Re 3690), f = 2 Hz, dt = 0.5 ms (four cycles in 4000
 steps) [paper + derived]. Grid [our choice, like the paper's 112 x 97 stretched
 grid]: uniform cells of L/32 = 0.031 L (finer than the paper's finest 0.038 L) in a
@@ -86,7 +86,7 @@ class FinRayConfig:
     density: float = 1000.0
     """Fluid density (kg/m^3); scales forces and power."""
     dt: float = 5e-4
-    """Numerical time step (s): one cycle at 2 Hz in 1000 steps [derived, REFERENCE.md]."""
+    """Numerical time step (s): one cycle at 2 Hz in 1000 steps [derived, docs/physics.md, "Episode length"]."""
     cells_per_length: int = 32
     """Grid cells per ray length in the uniform core (the paper's finest is 1/0.038 = 26)."""
     upstream: float = 8.0
