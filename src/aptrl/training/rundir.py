@@ -41,6 +41,11 @@ class CsvLog:
             writer.writerows(self.rows)
         tmp.replace(self.path)
 
+    def truncate(self, n: int) -> None:
+        """Keep the first ``n`` rows (a resumed run drops what came after its checkpoint)."""
+        self.rows = self.rows[:n]
+        self._rewrite()  # also drops a line half-written when the run was killed
+
     def write(self, row: dict[str, Any]) -> None:
         row = {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
         self.rows.append(row)

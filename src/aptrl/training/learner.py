@@ -1,0 +1,235 @@
+"""The learner: agent, replay buffer, update-to-data limiter and reward stages, no processes.
+
+A :class:`Learner` is what the three strategies share and what a checkpoint saves: it takes
+in transitions (:meth:`Learner.ingest`), says how many gradient updates the limiter allows
+now (:meth:`Learner.allowed_updates`), runs them (:meth:`Learner.update`), and hands over
+its complete state (:meth:`Learner.state_dict`). It never starts a process, sleeps or
+writes a file, so it is tested on its own with records built in memory; the runners
+(:mod:`aptrl.training.runner`) schedule it against the workers.
+
+Seam for a two-sided limiter: :meth:`Learner.collection_allowed` is where a limiter that
+also pauses the workers (when the learner falls behind the data) plugs in; the runners
+ask it before they let workers go on. With the one-sided UTD limiter it always says yes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from aptrl.agents import config_class, make_agent
+from aptrl.config import from_dict
+from aptrl.envs.rewards import GSConstants, RewardSchedule, reward_fn
+from aptrl.replay.buffer import ReplayBuffer
+from aptrl.training.config import TrainConfig
+from aptrl.training.limiter import UTDLimiter
+from aptrl.training.worker import EnvInfo
+
+
+class Learner:
+    """Agent, buffer, limiter and reward stages of one run.
+
+    Args:
+        cfg: the run's configuration (agent, buffer size, schedule, reward, budget).
+        info: the environment's spaces and physical quantities (:func:`probe_env`).
+        publish: called with ``(flat_weights, version)`` whenever :meth:`update` publishes
+            (APT every ``publish_every`` updates); ``None`` publishes nothing.
+        log: called with a message on a reward-stage switch.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        info: EnvInfo,
+        publish: Callable[[np.ndarray, int], None] | None = None,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.info = info
+        self.agent_cfg = from_dict(config_class(cfg.algo), cfg.agent, prefix="agent.")
+        self.agent = make_agent(cfg.algo, info.obs_dim, info.act_dim, self.agent_cfg, seed=cfg.seed)
+        self.batch_size = int(self.agent_cfg.batch_size)
+        self.buffer = ReplayBuffer(cfg.buffer_size, info.obs_dim, info.act_dim, info.physics_keys, seed=cfg.seed)
+        self.limiter = UTDLimiter(cfg.schedule.utd_pieces, cfg.schedule.learning_starts)
+        self.publish_fn = publish
+        self.log = log or (lambda msg: None)
+        self.publish_every = cfg.schedule.publish_every if cfg.strategy == "apt" else 0
+        self._init_rewards()
+        self.trained_stage: str | None = None  # the reward of the latest gradient update
+        self.last_agent_metrics: dict[str, float] = {}
+        self._updates_since_publish = 0
+        # telemetry of the current metrics window (read and reset by Telemetry)
+        self.busy = 0.0
+        self.lags: list[np.ndarray] = []
+        # transitions ingested since the last checkpoint: the next buffer segment
+        self.unflushed: list[np.ndarray] = []
+        self.on_ingest: Callable[[int], None] | None = None  # the progress bar
+
+    # ------------------------------------------------------------------ rewards (GSLF)
+    def _init_rewards(self) -> None:
+        """GSLF: the learner recomputes rewards from stored physics by the stage in force."""
+        cfg = self.cfg
+        self.reward_schedule: RewardSchedule | None = None
+        self.reward_constants: GSConstants | None = None
+        self.stage = 0
+        self._reward_fns: dict[str, Callable[[dict[str, np.ndarray]], np.ndarray]] = {}
+        if not cfg.reward:
+            return
+        self.reward_schedule = RewardSchedule.parse(cfg.reward, cfg.interactions)
+        self.reward_constants = GSConstants(**cfg.reward_constants)
+        missing = [k for k in self.reward_schedule.required_keys() if k not in self.info.physics_keys]
+        if missing:
+            raise ValueError(
+                f"reward {cfg.reward!r} needs the physical quantities {missing}, which {cfg.env} does not report "
+                f"(its physics_keys: {list(self.info.physics_keys)})"
+            )
+        self._reward_fns = {n: reward_fn(n, self.reward_constants) for n in self.reward_schedule.names()}
+
+    def stage_name(self) -> str:
+        return self.reward_schedule.stages[self.stage][0] if self.reward_schedule else "env"
+
+    def _relabel(self, records: np.ndarray) -> None:
+        """Rewards of new records by the current stage (in place)."""
+        keys = self.info.physics_keys
+        phys = {k: records["physics"][:, i] for i, k in enumerate(keys)}
+        records["reward"] = self._reward_fns[self.stage_name()](phys)
+
+    def _advance_stage(self) -> None:
+        """Switch reward stage when the interaction count passes its start; relabel the buffer."""
+        assert self.reward_schedule is not None
+        stage = self.reward_schedule.stage(self.interactions)
+        if stage == self.stage:
+            return
+        self.stage = stage
+        self.buffer.relabel(self._reward_fns[self.stage_name()])
+        self.log(
+            f"reward stage {stage}: {self.stage_name()} from {self.interactions} interactions "
+            f"({self.agent.updates} updates); {self.buffer.size} stored transitions relabelled"
+        )
+
+    # ------------------------------------------------------------------ data and updates
+    @property
+    def interactions(self) -> int:
+        return self.buffer.total_inserted
+
+    @property
+    def updates(self) -> int:
+        return self.agent.updates
+
+    def budget_left(self) -> int:
+        return max(0, self.cfg.interactions - self.interactions)
+
+    def collection_allowed(self) -> bool:
+        """May the workers go on collecting? (The one-sided UTD limiter never stops them.)"""
+        return True
+
+    def ingest(self, records: np.ndarray) -> None:
+        """Insert drained transitions (never beyond the interaction budget); record lags."""
+        room = self.cfg.interactions - self.interactions
+        if len(records) > room:
+            records = records[: max(room, 0)]
+        if len(records) == 0:
+            return
+        if self.reward_schedule is not None:
+            # split at a stage boundary so each transition gets the reward of its stage
+            boundary = next((st for _, st in self.reward_schedule.stages if self.interactions < st), None)
+            if boundary is not None and self.interactions + len(records) > boundary:
+                cut = boundary - self.interactions
+                self.ingest(records[:cut])
+                self.ingest(records[cut:])
+                return
+            self._advance_stage()
+            self._relabel(records)
+        self.buffer.add(records)
+        self.unflushed.append(records)
+        acted = records["policy_version"]
+        acted = acted[acted >= 0]
+        if acted.size:
+            self.lags.append(self.agent.updates - acted)
+        if self.on_ingest is not None:
+            self.on_ingest(len(records))
+
+    def allowed_updates(self) -> int:
+        if self.buffer.size < self.batch_size:
+            return 0
+        return self.limiter.allowed(self.interactions, self.agent.updates)
+
+    def update(self, n: int) -> None:
+        """``n`` gradient steps, publishing weights every ``publish_every`` (APT)."""
+        t0 = time.perf_counter()
+        for _ in range(n):
+            batch = self.buffer.sample(self.batch_size, self.agent.device)
+            self.last_agent_metrics = self.agent.update(batch)
+            self._updates_since_publish += 1
+            if self.publish_every and self._updates_since_publish >= self.publish_every:
+                self.publish()
+        if n > 0:  # the stage cannot change within one call
+            self.trained_stage = self.stage_name()
+        self.busy += time.perf_counter() - t0
+
+    def publish(self) -> None:
+        if self.publish_fn is not None:
+            self.publish_fn(self.agent.actor_flat_weights(), self.agent.updates)
+        self._updates_since_publish = 0
+
+    def eval_stage(self) -> str:
+        """The reward the current weights were trained on: an evaluation right at a stage
+        switch tests a policy that has not had an update under the new reward."""
+        return self.trained_stage or self.stage_name()
+
+    def take_unflushed(self) -> np.ndarray:
+        """The transitions ingested since the last call (the next buffer segment)."""
+        parts, self.unflushed = self.unflushed, []
+        if not parts:
+            return np.empty(0, dtype=self.buffer.dtype)
+        return np.concatenate(parts)
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything but the stored transitions (they are persisted as buffer segments):
+        agent with optimisers and RNGs, counters, the sampler's and torch's RNG states.
+        Only tensors, numbers, strings, lists and dicts: loadable with ``weights_only``."""
+        return {
+            "agent": self.agent.state_dict(),
+            "interactions": self.interactions,
+            "updates": self.agent.updates,
+            "stage": self.stage,
+            "trained_stage": self.trained_stage or "",
+            "updates_since_publish": self._updates_since_publish,
+            "buffer_rng": repr(self.buffer.rng.bit_generator.state),
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any], records: np.ndarray) -> None:
+        """Restore :meth:`state_dict` and the stored transitions ``records`` (oldest first,
+        the last ``buffer_size`` of the run); rewards are recomputed by the stage in force."""
+        import ast
+
+        if len(records) > self.buffer.capacity:
+            records = records[-self.buffer.capacity :]
+        self.agent.load_state_dict(state["agent"])
+        self.buffer.add(records)
+        self.buffer.total_inserted = int(state["interactions"])
+        self.buffer.rng.bit_generator.state = ast.literal_eval(state["buffer_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        self.stage = int(state["stage"])
+        self.trained_stage = state["trained_stage"] or None
+        self._updates_since_publish = int(state["updates_since_publish"])
+        if self.reward_schedule is not None and self.buffer.size:
+            self.buffer.relabel(self._reward_fns[self.stage_name()])
+        self.unflushed = []
+
+
+def learner_threads(requested: int, n_workers: int) -> int:
+    """Torch threads for the learner: as requested, or (0) the cores left after the workers
+    and the evaluator, at least one — more threads than free cores slow every update down."""
+    import os
+
+    if requested > 0:
+        return requested
+    return max(1, (os.cpu_count() or 1) - n_workers - 1)
+

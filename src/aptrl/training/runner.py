@@ -1,0 +1,305 @@
+"""Runners: one :class:`~aptrl.training.learner.Learner` scheduled against N workers.
+
+- **APT** (paper Algorithm 2, section 2.3, :class:`AptRunner`): workers step continuously
+  and the learner updates continuously; neither waits for the other. The learner's only
+  bound is the update-to-data limiter.
+- **ST** (paper Algorithm 1) and **SPT** (:class:`LockstepRunner`): each iteration every
+  environment takes ``n_i`` steps, the learner waits for the slowest, then updates; no
+  environment steps during updates. ST is SPT with one worker.
+
+A runner owns what needs processes: the backend (workers), the evaluator, the signal
+handlers and the loop; the learner, the checkpointer and the telemetry are handed in, so
+the strategies differ only in :meth:`Runner.loop`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from aptrl.envs.spec import EnvSpec
+from aptrl.training.backends import LocalBackend
+from aptrl.training.checkpointer import Checkpointer
+from aptrl.training.config import TrainConfig
+from aptrl.training.evaluator import EvalRequest, EvalSetup, Evaluator
+from aptrl.training.learner import Learner
+from aptrl.training.rundir import RunDir
+from aptrl.training.telemetry import Telemetry
+from aptrl.training.worker import EnvInfo
+
+if TYPE_CHECKING:
+    from aptrl.training.ray_backend import RayBackend
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or interrupted) run reports."""
+
+    run_dir: Path
+    interactions: int
+    updates: int
+    wall_time: float
+    final_test_return: float
+    interrupted: bool
+
+
+class _Terminate(Exception):
+    """SIGTERM turned into an exception in the main thread."""
+
+
+def _raise_terminate(signum: int, frame: Any) -> None:
+    raise _Terminate()
+
+
+@dataclass
+class RunState:
+    """The runner's own counters, saved with the learner's state."""
+
+    wall_time: float = 0.0
+    eval_index: int = 0
+    last_eval_interactions: int = -1
+    restarts: int = 0
+
+
+class Runner:
+    """Backend, evaluator, signals and the loop around a learner (subclasses give the loop)."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        learner: Learner,
+        telemetry: Telemetry,
+        checkpointer: Checkpointer,
+        run_dir: RunDir,
+        env_spec: EnvSpec,
+        env_info: EnvInfo,
+        n_workers: int,
+        resolved_config: dict[str, Any],
+    ) -> None:
+        self.cfg = cfg
+        self.learner = learner
+        self.telemetry = telemetry
+        self.checkpointer = checkpointer
+        self.run_dir = run_dir
+        self.env_spec = env_spec
+        self.env_info = env_info
+        self.n_workers = n_workers
+        self.resolved_config = resolved_config
+        self.state = RunState()
+        every = cfg.eval.every
+        self._next_eval = every if every > 0 else math.inf
+        self._next_checkpoint = cfg.checkpoint_interval
+        self.stopped_by = "interactions"
+        self.backend: LocalBackend | RayBackend
+        self.evaluator: Evaluator
+        learner.publish_fn = self.publish
+        learner.log = telemetry.log
+        learner.on_ingest = telemetry.progress
+
+    # ------------------------------------------------------------------ components
+    def make_backend(self) -> LocalBackend | RayBackend:
+        cfg = self.cfg
+        agent = self.learner.agent
+        common: dict[str, Any] = {
+            "env_spec": self.env_spec,
+            "env_info": self.env_info,
+            "actor_spec": agent.actor_spec(),
+            "n_workers": self.n_workers,
+            "seed": cfg.seed,
+            "random_steps": cfg.schedule.random_steps,
+            "n_params": agent.actor_flat_weights().size,
+            "ring_capacity": cfg.ring_capacity,
+            "lockstep": cfg.strategy in ("st", "spt"),
+        }
+        if cfg.backend == "ray":
+            from aptrl.training.ray_backend import RayBackend
+
+            return RayBackend(**common, address=cfg.ray_address)
+        return LocalBackend(**common)
+
+    def make_evaluator(self) -> Evaluator:
+        cfg, learner = self.cfg, self.learner
+        return Evaluator(
+            EvalSetup(
+                self.env_spec,
+                self.env_info,
+                learner.agent.actor_spec(),
+                cfg.eval.episodes,
+                cfg.eval.seed,
+                str(self.run_dir.episodes) if cfg.eval.save_episodes else None,
+                learner.reward_schedule.names() if learner.reward_schedule else (),
+                learner.reward_constants,
+            )
+        )
+
+    def publish(self, flat: Any, version: int) -> None:
+        self.backend.publish(flat, version)
+
+    # ------------------------------------------------------------------ resume
+    def restore(self, saved: dict[str, Any]) -> None:
+        """Continue the runner's counters of a checkpoint (``saved["runner"]``)."""
+        self.state = RunState(**saved)
+        every = self.cfg.eval.every
+        self._next_eval = (self.learner.interactions // every + 1) * every if every > 0 else math.inf
+        self._next_checkpoint = self.state.wall_time + self.cfg.checkpoint_interval
+
+    # ------------------------------------------------------------------ housekeeping
+    def housekeeping(self, force_metrics: bool = False) -> None:
+        log = self.telemetry.log
+        for k in self.backend.check_health():
+            self.state.restarts += 1
+            log(f"worker {k} died and was replaced (restart {self.backend.restarts[k]})")
+        for _, msg in self.backend.faults():
+            log(f"fault: {msg}")
+        if self.learner.interactions >= self._next_eval:
+            self.submit_eval()
+            self._next_eval += self.cfg.eval.every
+        self.telemetry.write_evals(self.evaluator.poll())
+        if force_metrics or self.telemetry.due():
+            self.write_metrics()
+        now = self.telemetry.now()
+        if now >= self._next_checkpoint:
+            self.checkpoint()
+            self._next_checkpoint = now + self.cfg.checkpoint_interval
+
+    def write_metrics(self) -> None:
+        self.telemetry.write_metrics(
+            self.learner, self.backend.worker_stats(), self.state.restarts, self.evaluator.skipped
+        )
+
+    def submit_eval(self) -> None:
+        learner = self.learner
+        self.evaluator.submit(
+            EvalRequest(
+                index=self.state.eval_index,
+                interactions=learner.interactions,
+                updates=learner.updates,
+                wall_time=self.telemetry.now(),
+                version=learner.updates,
+                weights=learner.agent.actor_flat_weights(),
+                stage=learner.eval_stage(),
+            )
+        )
+        self.state.eval_index += 1
+        self.state.last_eval_interactions = learner.interactions
+
+    def checkpoint(self) -> Path:
+        """Learner state, runner counters and replay buffer (:class:`Checkpointer`)."""
+        self.state.wall_time = self.telemetry.now()
+        state = self.learner.state_dict()
+        state["runner"] = dict(vars(self.state))
+        state["config"] = self.resolved_config
+        state["eval_index"] = self.state.eval_index
+        state["wall_time"] = self.state.wall_time
+        return self.checkpointer.save(state, self.learner.buffer)
+
+    def budget_left(self) -> bool:
+        """Interactions still to collect and wall time (``time_limit``) still left."""
+        limit = self.cfg.time_limit
+        if limit and self.telemetry.now() >= limit:
+            self.stopped_by = "time_limit"
+            return False
+        return self.learner.interactions < self.cfg.interactions
+
+    # ------------------------------------------------------------------ the run
+    def loop(self) -> None:
+        raise NotImplementedError
+
+    def run(self) -> TrainResult:
+        """Run the strategy to the interaction budget, or until interrupted."""
+        cfg, learner, telemetry = self.cfg, self.learner, self.telemetry
+        telemetry.open_progress(learner.interactions)
+        self.backend = self.make_backend()
+        self.evaluator = self.make_evaluator()
+        interrupted = False
+        old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+        telemetry.start_clock(self.state.wall_time, learner.interactions, learner.updates)
+        self.run_dir.status("running")
+        try:
+            signal.signal(signal.SIGTERM, _raise_terminate)
+            # explicitly: a process started in the background by a shell inherits SIGINT ignored,
+            # and kill -INT must still stop the run cleanly
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            learner.publish()  # version 0: workers act with the initial policy after the random phase
+            self.backend.start()
+            self.run_dir.write_json("workers.json", {"learner": os.getpid(), "workers": self.backend.pids()})
+            telemetry.log(
+                f"training {cfg.env} with {cfg.strategy.upper()} x{self.n_workers} ({cfg.algo}), "
+                f"{cfg.interactions} interactions -> {self.run_dir.path}"
+            )
+            self.loop()
+            if self.stopped_by == "time_limit":
+                telemetry.log(f"time limit of {cfg.time_limit:g} s reached at {learner.interactions} interactions")
+            self.backend.close()
+            if self.state.eval_index == 0 or self.state.last_eval_interactions != learner.interactions:
+                self.submit_eval()  # the final policy is always evaluated
+            telemetry.write_evals(self.evaluator.drain())
+        except (KeyboardInterrupt, _Terminate):
+            interrupted = True
+            telemetry.log("interrupted: stopping workers and writing a final checkpoint")
+        except BaseException as exc:
+            self.run_dir.status("failed", error=repr(exc))
+            raise
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
+            signal.signal(signal.SIGINT, old_int)
+            self.backend.close()
+            self.evaluator.close()
+            self.write_metrics()
+            self.checkpoint()
+            telemetry.close()
+        wall = telemetry.now()
+        self.run_dir.status(
+            "interrupted" if interrupted else "finished",
+            interactions=learner.interactions,
+            updates=learner.updates,
+            wall_time=wall,
+            final_test_return=telemetry.latest_test_return,
+            **({} if interrupted else {"stopped_by": self.stopped_by}),
+        )
+        return TrainResult(
+            self.run_dir.path, learner.interactions, learner.updates, wall, telemetry.latest_test_return, interrupted
+        )
+
+
+class AptRunner(Runner):
+    """APT, paper Algorithm 2: the workers free-running (started once, never waited for)."""
+
+    def loop(self) -> None:
+        learner, backend = self.learner, self.backend
+        chunk = self.cfg.schedule.update_chunk
+        while self.budget_left():
+            learner.ingest(backend.drain())  # whatever the workers wrote since the last look
+            n = min(learner.allowed_updates(), chunk)  # the UTD limiter is the only bound
+            if n > 0:
+                learner.update(n)  # publishes every publish_every updates
+            else:
+                time.sleep(0.0005)  # the limiter holds the learner; workers keep stepping
+            self.housekeeping()
+
+
+class LockstepRunner(Runner):
+    """ST (paper Algorithm 1) and its synchronous parallel version SPT."""
+
+    def loop(self) -> None:
+        learner, backend = self.learner, self.backend
+        n_i = self.cfg.schedule.collect_steps
+        while self.budget_left():
+            per_worker = -(-learner.budget_left() // self.n_workers)
+            backend.release_steps(max(1, min(n_i, per_worker)))
+            while backend.pending() > 0:  # wait for the slowest environment
+                learner.ingest(backend.drain())
+                if backend.pending() > 0:
+                    time.sleep(0.0002)
+                    self.housekeeping()
+            learner.update(learner.allowed_updates())
+            learner.publish()
+            self.housekeeping()
+
+
+RUNNERS: dict[str, type[Runner]] = {"st": LockstepRunner, "spt": LockstepRunner, "apt": AptRunner}

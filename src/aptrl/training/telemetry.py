@@ -1,0 +1,227 @@
+"""What a run reports while it runs: ``metrics.csv``, ``eval.csv``, ``events.log``,
+TensorBoard scalars and the progress bar.
+
+:class:`Telemetry` turns the learner's counters and the workers' shared statistics into one
+metrics row per ``metrics_interval`` and writes the evaluations as they come back. It
+keeps the row counts a checkpoint records, so a resumed run can cut its logs back to
+the checkpoint (:meth:`Telemetry.cut_to`) instead of keeping rows of a killed segment.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aptrl.training.config import TrainConfig
+from aptrl.training.evaluator import EvalRequest
+from aptrl.training.learner import Learner
+from aptrl.training.rundir import RunDir
+from aptrl.training.worker import STAT_ACTIVE, STAT_EPISODES, STAT_FAULTS, STAT_LAST_RETURN, STAT_WAIT
+
+METRIC_COLUMNS = [
+    "wall_time",
+    "interactions",
+    "updates",
+    "utd",
+    "learner_busy",
+    "worker_busy_mean",
+    "worker_busy_min",
+    "policy_lag_mean",
+    "policy_lag_max",
+    "transitions_per_s",
+    "updates_per_s",
+    "buffer_size",
+    "episodes",
+    "train_return",
+    "faults",
+    "worker_restarts",
+    "eval_skipped",
+    "stage",
+]
+EVAL_COLUMNS = ["eval_index", "interactions", "updates", "wall_time", "policy_version", "stage", "test_return"]
+
+
+class Telemetry:
+    """Metric rows, evaluation rows, the event log, TensorBoard and the progress bar of a run."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: RunDir) -> None:
+        self.cfg = cfg
+        self.run_dir = run_dir
+        self.metrics_log = run_dir.csv("metrics.csv", METRIC_COLUMNS)
+        self.eval_log = run_dir.csv("eval.csv", EVAL_COLUMNS)
+        self.tb = _tensorboard_writer(run_dir.path / "tensorboard")
+        self.pbar: Any = None
+        self.t_start = time.perf_counter()  # set again by the runner (a resumed run's clock continues)
+        self.latest_test_return = math.nan
+        self._last_row: dict[str, Any] = {
+            "t": 0.0,
+            "interactions": 0,
+            "updates": 0,
+            "worker_active": None,
+            "worker_wait": None,
+        }
+
+    # ------------------------------------------------------------------ clock and events
+    def now(self) -> float:
+        return time.perf_counter() - self.t_start
+
+    def start_clock(self, offset: float, interactions: int, updates: int) -> None:
+        """Run time starts at ``offset`` (the time of the checkpoint a run resumes from)."""
+        self.t_start = time.perf_counter() - offset
+        self._last_row.update({"t": offset, "interactions": interactions, "updates": updates})
+
+    def open_progress(self, initial: int) -> None:
+        if self.cfg.progress:
+            from tqdm.auto import tqdm
+
+            self.pbar = tqdm(
+                total=self.cfg.interactions,
+                initial=initial,
+                unit="int",
+                dynamic_ncols=True,
+                desc=f"{self.cfg.strategy.upper()}",
+                smoothing=0.05,
+            )
+
+    def progress(self, n: int) -> None:
+        if self.pbar is not None:
+            self.pbar.update(n)
+
+    def log(self, msg: str) -> None:
+        line = f"[aptrl {self.now():8.1f}s] {msg}"
+        if self.pbar is not None:
+            self.pbar.write(line)
+        else:
+            print(line, flush=True)
+        with (self.run_dir.path / "events.log").open("a") as f:
+            f.write(line + "\n")
+
+    def due(self) -> bool:
+        return self.now() - self._last_row["t"] >= self.cfg.metrics_interval
+
+    # ------------------------------------------------------------------ rows
+    def write_evals(self, done: list[tuple[EvalRequest, dict[str, float]]]) -> None:
+        for req, summary in done:
+            row: dict[str, Any] = {
+                "eval_index": req.index,
+                "interactions": req.interactions,
+                "updates": req.updates,
+                "wall_time": req.wall_time,
+                "policy_version": req.version,
+                "stage": req.stage,
+                **summary,
+            }
+            self.eval_log.write(row)
+            self.latest_test_return = float(row["test_return"])
+            self._tb_scalars({"eval/" + k: v for k, v in summary.items()}, req.interactions)
+
+    def write_metrics(self, learner: Learner, stats: np.ndarray, restarts: int, eval_skipped: int) -> None:
+        now = self.now()
+        last = self._last_row
+        dt = max(now - last["t"], 1e-9)
+        active, wait = stats[:, STAT_ACTIVE], stats[:, STAT_WAIT]
+        # busy = share of the window a worker spent stepping, acting and writing, i.e. not
+        # waiting (for a lock-step permit or a full ring). Waits are published the moment
+        # they end; a worker that only started during the window counts its active share.
+        if last["worker_active"] is None or last["worker_active"].shape != active.shape:
+            busy = np.clip((active - wait) / dt, 0.0, 1.0)
+        else:
+            running = last["worker_active"] > 0
+            fresh = np.clip((active - wait) / dt, 0.0, 1.0)
+            busy = np.where(running, np.clip(1.0 - (wait - last["worker_wait"]) / dt, 0.0, 1.0), fresh)
+        lags = np.concatenate(learner.lags) if learner.lags else np.zeros(0)
+        interactions, updates = learner.interactions, learner.updates
+        d_int = interactions - last["interactions"]
+        d_upd = updates - last["updates"]
+        returns = stats[:, STAT_LAST_RETURN][stats[:, STAT_EPISODES] > 0]
+        row: dict[str, Any] = {
+            "wall_time": now,
+            "interactions": interactions,
+            "updates": updates,
+            "utd": updates / max(interactions, 1),
+            "learner_busy": min(learner.busy / dt, 1.0),
+            "worker_busy_mean": float(busy.mean()) if busy.size else math.nan,
+            "worker_busy_min": float(busy.min()) if busy.size else math.nan,
+            "policy_lag_mean": float(lags.mean()) if lags.size else math.nan,
+            "policy_lag_max": float(lags.max()) if lags.size else math.nan,
+            "transitions_per_s": d_int / dt,
+            "updates_per_s": d_upd / dt,
+            "buffer_size": learner.buffer.size,
+            "episodes": int(stats[:, STAT_EPISODES].sum()),
+            "train_return": float(returns.mean()) if returns.size else math.nan,
+            "faults": int(stats[:, STAT_FAULTS].sum()),
+            "worker_restarts": restarts,
+            "eval_skipped": eval_skipped,
+            "stage": learner.stage_name(),
+            **learner.last_agent_metrics,
+        }
+        self.metrics_log.write(row)
+        self._tb_scalars({"train/" + k: v for k, v in row.items() if k != "interactions"}, interactions)
+        if self.pbar is not None:
+            self.pbar.set_postfix(
+                upd_s=f"{row['updates_per_s']:.0f}",
+                busy=f"{row['learner_busy']:.2f}",
+                test=f"{self.latest_test_return:.1f}",
+                refresh=False,
+            )
+        learner.busy = 0.0
+        learner.lags = []
+        self._last_row = {
+            "t": now,
+            "interactions": interactions,
+            "updates": updates,
+            "worker_active": active,
+            "worker_wait": wait,
+        }
+
+    def _tb_scalars(self, scalars: dict[str, Any], step: int) -> None:
+        if self.tb is None:
+            return
+        for k, v in scalars.items():
+            if isinstance(v, (int, float)) and math.isfinite(v):
+                self.tb.add_scalar(k, v, step)
+
+    # ------------------------------------------------------------------ resume
+    def counts(self) -> dict[str, int]:
+        """Rows written so far, recorded by a checkpoint."""
+        return {"metrics_rows": len(self.metrics_log.rows), "eval_rows": len(self.eval_log.rows)}
+
+    def cut_to(self, metrics_rows: int, eval_rows: int) -> int:
+        """Drop the rows written after the checkpoint a run resumes from, and their episode
+        files; returns the next evaluation index (one past the last kept row)."""
+        self.metrics_log.truncate(metrics_rows)
+        self.eval_log.truncate(eval_rows)
+        kept = [int(r["eval_index"]) for r in self.eval_log.rows]
+        next_index = max(kept) + 1 if kept else 0
+        episodes = self.run_dir.episodes
+        for path in episodes.glob("eval_*.npz"):
+            try:
+                index = int(path.stem.split("_")[1])
+            except (IndexError, ValueError):
+                continue
+            if index >= next_index:
+                path.unlink()
+        for path in episodes.glob("*.tmp.npz"):  # an evaluation killed while it wrote
+            path.unlink()
+        return next_index
+
+    def close(self) -> None:
+        if self.pbar is not None:
+            self.pbar.close()
+            self.pbar = None
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None
+
+
+def _tensorboard_writer(path: Path) -> Any:
+    """A TensorBoard writer when the ``tensorboard`` extra is installed, else ``None``."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(path))
