@@ -134,12 +134,15 @@ def test_periodic_start_is_generated_once_and_reused(tmp_path, monkeypatch):
     monkeypatch.setenv("APTRL_CACHE_DIR", str(tmp_path))
     env = make(start="periodic", periodic_cycles=0.01)
     obs1, _ = env.reset(seed=0)
-    files = list(tmp_path.glob("finray_periodic_*.pkl"))
+    files = list(tmp_path.glob("finray_periodic_*.npz"))
     assert len(files) == 1
     assert env.sim.step_index == 10  # 0.01 cycles at 2 Hz, dt 0.5 ms
     other = make(start="periodic", periodic_cycles=0.01)  # a new env (another worker) loads the cache
     obs2, _ = other.reset(seed=0)
     assert np.array_equal(obs1, obs2)
+    a, b = env.sim.get_state(), other.sim.get_state()  # the state read back from .npz is the same, bit for bit
+    assert np.array_equal(a.flow.u, b.flow.u) and np.array_equal(a.ray.angles, b.ray.angles)
+    assert a.step_index == b.step_index and a.flow.t == b.flow.t
     rest, _ = make().reset(seed=0)
     assert not np.array_equal(obs1, rest)
 

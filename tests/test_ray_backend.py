@@ -162,4 +162,4 @@ def test_interrupt_stops_the_ray_actors_and_checkpoints(tmp_path):
         time.sleep(0.2)
     assert not [p for p in pids if _alive(p)], "Ray actors outlived the run"
     assert json.loads((run / "status.json").read_text())["state"] == "interrupted"
-    assert (run / "checkpoints" / "checkpoint.pt").exists()
+    assert list((run / "checkpoints").glob("state-*/state.pt"))

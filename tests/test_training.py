@@ -81,7 +81,9 @@ def test_strategies_write_a_complete_run_folder(tmp_path, strategy, workers):
     ):
         assert col in metrics[0]
     assert int(metrics[-1]["interactions"]) == 600
-    assert (run / "checkpoints" / "checkpoint.pt").exists() and (run / "checkpoints" / "buffer.npz").exists()
+    states = sorted((run / "checkpoints").glob("state-*"))
+    assert states and (states[-1] / "state.pt").exists() and (states[-1] / "meta.json").exists()
+    assert list((run / "checkpoints" / "buffer").glob("seg-*.npy"))
     assert len(list((run / "episodes").glob("eval_*.npz"))) == len(evals)
     assert json.loads((run / "status.json").read_text())["state"] == "finished"
 
@@ -195,7 +197,7 @@ def test_interrupt_checkpoints_and_leaves_no_orphans(tmp_path, sig):
     time.sleep(0.5)
     assert not [p for p in pids if _alive(p)], "worker processes outlived the learner"
     assert json.loads((run / "status.json").read_text())["state"] == "interrupted"
-    assert (run / "checkpoints" / "checkpoint.pt").exists()
+    assert list((run / "checkpoints").glob("state-*/state.pt"))
 
 
 def test_cli_rejects_bad_input(tmp_path):

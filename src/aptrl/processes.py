@@ -30,3 +30,55 @@ def single_threaded_children() -> Iterator[None]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make this child process end when its parent dies, however the parent dies.
+
+    Linux: the kernel sends SIGKILL to this process when the thread that started it ends
+    (``prctl(PR_SET_PDEATHSIG)``); a parent that died before the call is caught by the
+    pid check after it. Elsewhere the children's own parent-pid watchdogs remain.
+    """
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # no prctl (an unusual libc): the watchdogs remain
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(0)
+
+
+def child_main(parent_pid: int, target: str, payload: bytes, light_args: tuple) -> None:
+    """Entry point of the run's child processes (started with ``spawn``).
+
+    The parent-death signal is set before anything heavy is imported: the arguments that
+    import torch and the simulators travel as ``payload`` (pickled by the parent, loaded
+    here afterwards), so a child whose parent dies during its start-up still ends within a
+    fraction of a second. ``light_args`` (shared-memory objects, queues) are passed as usual.
+    """
+    die_with_parent(parent_pid)
+    import importlib
+    import pickle
+
+    module, name = target.split(":")
+    fn = getattr(importlib.import_module(module), name)
+    fn(*pickle.loads(payload), *light_args)
+
+
+def start_child(ctx: object, target: str, heavy_args: tuple, light_args: tuple, name: str) -> object:
+    """Start ``target`` (``"module:function"``) in a daemon child of context ``ctx`` that
+    dies with this process; it is called as ``function(*heavy_args, *light_args)``."""
+    import pickle
+
+    payload = pickle.dumps(heavy_args)
+    proc = ctx.Process(  # type: ignore[attr-defined]
+        target=child_main, args=(os.getpid(), target, payload, light_args), name=name, daemon=True
+    )
+    with single_threaded_children():
+        proc.start()
+    return proc

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import os
-import pickle
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -187,17 +187,19 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
 
             key = hashlib.sha256(repr((asdict(self.config), self.periodic_cycles, REVISION)).encode()).hexdigest()[:16]
             cache = Path(os.environ.get("APTRL_CACHE_DIR", Path.home() / ".cache" / "aptrl"))
-            path = cache / f"finray_periodic_{key}.pkl"
+            path = cache / f"finray_periodic_{key}.npz"
             if path.exists():
-                self._initial_state = pickle.loads(path.read_bytes())
+                # arrays only (no pickle): a cache file cannot run code when it is read
+                with np.load(path, allow_pickle=False) as arrays:
+                    self._initial_state = _state_from_arrays(self.sim.get_state(), dict(arrays))
             else:
                 self.sim.reset(0.0)
                 for _ in range(int(round(self.periodic_cycles / self.config.motion.frequency / self.config.dt))):
                     self.sim.step(0.0)
                 self._initial_state = self.sim.get_state()
                 cache.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-                tmp.write_bytes(pickle.dumps(self._initial_state))
+                tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
+                np.savez(tmp, **_state_to_arrays(self._initial_state))
                 os.replace(tmp, path)
         return self._initial_state
 
@@ -292,3 +294,37 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
     def ray_positions(self) -> np.ndarray:
         """Current ray node positions ``(n+1, 2)`` (m), for figures."""
         return self.sim.ray.positions.copy()
+
+
+def _state_to_arrays(state: Any, prefix: str = "") -> dict[str, Any]:
+    """A solver state (nested dataclasses of arrays and numbers) as flat named arrays for
+    ``np.savez``; ``None`` fields are marked ``NAME.none``."""
+    if dataclasses.is_dataclass(state):
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(state):
+            out.update(_state_to_arrays(getattr(state, f.name), f"{prefix}{f.name}."))
+        return out
+    name = prefix.rstrip(".")
+    if state is None:
+        return {name + ".none": np.zeros(0)}
+    return {name: np.asarray(state)}
+
+
+def _state_from_arrays(template: Any, arrays: dict[str, np.ndarray], prefix: str = "") -> Any:
+    """Inverse of :func:`_state_to_arrays`, shaped by ``template`` (a state of the same
+    solver: its field types say which leaves are numbers)."""
+    if dataclasses.is_dataclass(template):
+        values = {f.name: _state_from_arrays(getattr(template, f.name), arrays, f"{prefix}{f.name}.")
+                  for f in dataclasses.fields(template)}
+        return replace(template, **values)  # type: ignore[type-var]
+    name = prefix.rstrip(".")
+    if name + ".none" in arrays:
+        return None
+    value = arrays[name]
+    if isinstance(template, bool):
+        return bool(value)
+    if isinstance(template, (int, np.integer)):
+        return int(value)
+    if isinstance(template, (float, np.floating)):
+        return float(value)
+    return value.copy()

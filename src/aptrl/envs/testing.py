@@ -7,6 +7,7 @@ can build them like any user environment.
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,10 @@ class FaultyEnv(TargetEnv):
             segfaulting solver or an out-of-memory kill would — but only while the file
             ``crash_marker`` does not exist (it is created first), so a replacement
             worker runs normally (0: never).
-        crash_marker: path of that file.
+        crash_marker: path of that file; empty: every process crashes at ``crash_at``.
+        hang_at: at this step the env hangs (sleeps for an hour), as a stuck solver would —
+            once per ``hang_marker`` file, created first (0: never).
+        hang_marker: path of that file.
         **kwargs: passed to :class:`TargetEnv`.
     """
 
@@ -44,6 +48,8 @@ class FaultyEnv(TargetEnv):
         abort_every: int = 0,
         crash_at: int = 0,
         crash_marker: str = "",
+        hang_at: int = 0,
+        hang_marker: str = "",
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
@@ -52,13 +58,21 @@ class FaultyEnv(TargetEnv):
         self.abort_every = abort_every
         self.crash_at = crash_at
         self.crash_marker = crash_marker
+        self.hang_at = hang_at
+        self.hang_marker = hang_marker
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         FaultyEnv._process_steps += 1
         n = FaultyEnv._process_steps
-        if self.crash_at and n == self.crash_at and self.crash_marker and not Path(self.crash_marker).exists():
-            Path(self.crash_marker).touch()
-            os._exit(17)
+        if self.crash_at and n == self.crash_at:
+            if not self.crash_marker:
+                os._exit(17)  # every process that gets this far: a worker that always fails
+            if not Path(self.crash_marker).exists():
+                Path(self.crash_marker).touch()
+                os._exit(17)
+        if self.hang_at and n == self.hang_at and self.hang_marker and not Path(self.hang_marker).exists():
+            Path(self.hang_marker).touch()
+            time.sleep(3600)
         if self.raise_every and n % self.raise_every == 0:
             raise RuntimeError(f"simulated solver divergence at process step {n}")
         obs, reward, terminated, truncated, info = super().step(action)

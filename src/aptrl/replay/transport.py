@@ -1,26 +1,72 @@
 """Shared-memory transport between environment workers and the learner (one machine).
 
-Two objects, both lock-light and copy-once:
+Nothing here takes a lock, so nothing can be left locked: a worker SIGKILLed at any
+instruction leaves every object usable by the learner and by its replacement.
 
 - :class:`TransitionRing`: a single-producer / single-consumer ring of fixed-size
   transition rows in shared memory. The worker writes a row into its slot and then
-  advances ``head`` (under a lock, the barrier that orders the row before the counter);
-  the learner copies ``[tail, head)`` out in one slice and advances ``tail``. No
+  advances ``head`` (one aligned 8-byte store); the learner copies ``[tail, head)`` out
+  in one slice and advances ``tail``. A producer killed between the two leaves a row that
+  was never published: the replacement overwrites it, nothing is duplicated. No
   per-transition pickling.
 - :class:`WeightBoard`: the latest actor weights as one float32 vector plus a version
-  counter (the learner's update count when they were published). Workers compare the
-  version between steps and copy only when it changed; the learner never waits for them.
+  counter (the learner's update count when they were published), guarded by a sequence
+  counter (a seqlock): the learner makes it odd, copies, makes it even; a reader copies
+  and retries if the counter was odd or changed meanwhile. Readers write nothing shared,
+  so a reader killed halfway through a copy affects no one.
+- :class:`StopFlag` and :class:`MessageRing`: the stop request and the workers' fault
+  messages, in the same lock-free style (a ``multiprocessing`` Event or Queue holds a
+  lock while it is used).
 
-Both are built from ``multiprocessing`` shared ctypes, handed to worker processes when
+Ordering: each side's stores become visible in program order on x86-64 (TSO), and the
+interpreter's own atomic operations between two Python statements act as barriers on
+other CPUs; the counter is always written after (producer) and read before (consumer)
+the data it guards.
+
+All are built from ``multiprocessing`` raw shared ctypes, handed to worker processes when
 they start (a replaced worker gets the same objects, so nothing buffered is lost).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
 import numpy as np
+
+
+def _parse_pause(spec: str | None) -> tuple[str, int, str] | None:
+    """``APTRL_TEST_PAUSE=point:N:marker``: stop this process (SIGSTOP) the N-th time it
+    passes ``point`` (``push``: a row written, its head not yet published; ``weights``: a
+    weight copy taken, not yet validated), once per ``marker`` file (which gets the pid).
+    Lets a test SIGKILL a worker from outside at a deterministic point."""
+    if not spec:
+        return None
+    point, n, marker = spec.split(":", 2)
+    return point, int(n), marker
+
+
+_PAUSE = _parse_pause(os.environ.get("APTRL_TEST_PAUSE"))
+_passes: dict[str, int] = {}
+
+
+def _pause_point(point: str) -> None:
+    assert _PAUSE is not None
+    name, n, marker = _PAUSE
+    if name != point:
+        return
+    _passes[point] = _passes.get(point, 0) + 1
+    if _passes[point] == n:
+        try:  # once per marker, whichever process gets here first
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        import signal
+
+        os.kill(os.getpid(), signal.SIGSTOP)
 
 
 class RowLayout:
@@ -65,9 +111,9 @@ class RowLayout:
 class TransitionRing:
     """SPSC ring of transition records (stored as flat float64 rows) in shared memory.
 
-    Only the producer writes ``head`` (under its lock: the release that orders the row
-    write before it) and only the consumer writes ``tail``; each side keeps its own
-    counter locally, so a push costs one copy and one uncontended lock.
+    Only the producer writes ``head`` and only the consumer writes ``tail``, each one
+    aligned 8-byte store after (producer) the row it publishes; each side keeps its own
+    counter locally, so a push costs one copy and one store.
     """
 
     def __init__(self, ctx: Any, dtype: np.dtype, capacity: int) -> None:
@@ -77,7 +123,7 @@ class TransitionRing:
         self.dtype = self.layout.dtype
         self.capacity = int(capacity)
         self._raw = ctx.RawArray("d", self.capacity * self.layout.width)
-        self._head = ctx.Value("q", 0)  # rows written (monotonic), published under its lock
+        self._head = ctx.RawValue("q", 0)  # rows written (monotonic), one aligned 8-byte store
         self._tail = ctx.RawValue("q", 0)  # rows consumed (monotonic), one aligned 8-byte store
         self._view: np.ndarray | None = None
         self._head_local: int | None = None
@@ -95,8 +141,7 @@ class TransitionRing:
         return self._view
 
     def head(self) -> int:
-        with self._head.get_lock():
-            return int(self._head.value)
+        return int(self._head.value)
 
     def tail(self) -> int:
         return int(self._tail.value)
@@ -113,8 +158,9 @@ class TransitionRing:
         if head - self._tail.value >= self.capacity:  # a stale tail only errs on the safe side
             return False
         self.slots[head % self.capacity] = row
-        with self._head.get_lock():
-            self._head.value = head + 1
+        if _PAUSE is not None:
+            _pause_point("push")
+        self._head.value = head + 1  # publishes the row
         self._head_local = head + 1
         return True
 
@@ -152,12 +198,13 @@ class TransitionRing:
 
 
 class WeightBoard:
-    """Latest published actor weights (float32 vector) and their version."""
+    """Latest published actor weights (float32 vector) and their version, under a seqlock."""
 
     def __init__(self, ctx: Any, n_params: int) -> None:
         self.n_params = int(n_params)
         self._raw = ctx.RawArray("f", self.n_params)
-        self._version = ctx.Value("q", -1)  # -1: nothing published yet
+        self._seq = ctx.RawValue("q", 0)  # odd while the learner writes
+        self._version = ctx.RawValue("q", -1)  # -1: nothing published yet
         self._view: np.ndarray | None = None
 
     def __getstate__(self) -> dict[str, Any]:
@@ -172,18 +219,82 @@ class WeightBoard:
         return self._view
 
     def version(self) -> int:
-        # An aligned 8-byte read; the lock in publish/read orders it against the copy.
+        """The version last published (a hint: :meth:`read` returns a consistent pair)."""
         return int(self._version.value)
 
     def publish(self, flat: np.ndarray, version: int) -> None:
-        """Learner side: replace the weights and bump the version (one memcpy under a lock)."""
+        """Learner side (the only writer): replace the weights and set the version."""
         if flat.shape != (self.n_params,):
             raise ValueError(f"weights have shape {flat.shape}, board holds ({self.n_params},)")
-        with self._version.get_lock():
-            self._weights[:] = flat
-            self._version.value = int(version)
+        seq = int(self._seq.value)
+        self._seq.value = seq + 1  # odd: readers retry
+        self._weights[:] = flat
+        self._version.value = int(version)
+        self._seq.value = seq + 2
 
     def read(self) -> tuple[np.ndarray, int]:
-        """Worker side: a consistent copy of the weights and their version."""
-        with self._version.get_lock():
-            return self._weights.copy(), int(self._version.value)
+        """Worker side: a consistent copy of the weights and their version (retries while
+        the learner is writing; it writes one memcpy at a time, so this ends)."""
+        while True:
+            before = int(self._seq.value)
+            if before & 1:
+                time.sleep(0)
+                continue
+            flat = self._weights.copy()
+            version = int(self._version.value)
+            if _PAUSE is not None:
+                _pause_point("weights")
+            if int(self._seq.value) == before:
+                return flat, version
+
+
+class StopFlag:
+    """A stop request in shared memory (the ``is_set``/``set`` of an Event, without its lock)."""
+
+    def __init__(self, ctx: Any) -> None:
+        self._flag = ctx.RawValue("b", 0)
+
+    def set(self) -> None:
+        self._flag.value = 1
+
+    def is_set(self) -> bool:
+        return bool(self._flag.value)
+
+
+class MessageRing:
+    """SPSC ring of short text messages (a worker's faults) in shared memory.
+
+    ``put_nowait`` drops a message when the ring is full (the fault counters in the
+    workers' statistics stay exact); a message is cut to ``width`` bytes.
+    """
+
+    def __init__(self, ctx: Any, capacity: int = 64, width: int = 2048) -> None:
+        self.capacity, self.width = int(capacity), int(width)
+        self._raw = ctx.RawArray("B", self.capacity * self.width)
+        self._len = ctx.RawArray("i", self.capacity)
+        self._head = ctx.RawValue("q", 0)
+        self._tail = ctx.RawValue("q", 0)
+
+    def put_nowait(self, item: tuple[int, str]) -> None:
+        worker, text = item
+        head = int(self._head.value)
+        if head - int(self._tail.value) >= self.capacity:
+            return
+        data = f"{int(worker)}\x00{text}".encode("utf-8", "replace")[: self.width]
+        slot = head % self.capacity
+        buf = np.frombuffer(self._raw, dtype=np.uint8)
+        buf[slot * self.width : slot * self.width + len(data)] = np.frombuffer(data, dtype=np.uint8)
+        self._len[slot] = len(data)
+        self._head.value = head + 1
+
+    def drain(self) -> list[tuple[int, str]]:
+        head, tail = int(self._head.value), int(self._tail.value)
+        buf = np.frombuffer(self._raw, dtype=np.uint8)
+        out = []
+        for i in range(tail, head):
+            slot = i % self.capacity
+            data = bytes(buf[slot * self.width : slot * self.width + self._len[slot]]).decode("utf-8", "replace")
+            worker, _, text = data.partition("\x00")
+            out.append((int(worker), text))
+        self._tail.value = head
+        return out

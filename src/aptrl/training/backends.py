@@ -11,23 +11,64 @@ do not change.
 
 from __future__ import annotations
 
+import collections
 import multiprocessing as mp
 import os
-import queue
+import signal
 import time
 from typing import Any
 
 import numpy as np
 
-from aptrl.processes import single_threaded_children
+from aptrl.processes import start_child
 from aptrl.replay.buffer import transition_dtype
-from aptrl.replay.transport import TransitionRing, WeightBoard
-from aptrl.training.worker import N_STATS, EnvInfo, EnvSpec, WorkerChannels, WorkerSetup, worker_main
+from aptrl.replay.transport import MessageRing, StopFlag, TransitionRing, WeightBoard
+from aptrl.training.worker import (
+    N_STATS,
+    STAT_STEP_START,
+    EnvInfo,
+    EnvSpec,
+    WorkerChannels,
+    WorkerSetup,
+)
 
 
-def worker_seed(seed: int, worker_id: int, restart: int = 0) -> int:
-    """Distinct, reproducible seeds per worker and per restart of a worker."""
-    return int(seed) + 1000 * (worker_id + 1) + 100_003 * restart
+def worker_seed(seed: int, worker_id: int, restart: int = 0, generation: int = 0) -> int:
+    """Distinct, reproducible seeds per worker, per restart of a worker and per resumed
+    segment of a run (``generation``: a resumed run must not replay the episodes it had)."""
+    return int(seed) + 1000 * (worker_id + 1) + 100_003 * restart + 10_000_019 * generation
+
+
+class WorkerFailure(RuntimeError):
+    """A worker died more often than the restart cap allows; names it and its last error."""
+
+
+class Supervisor:
+    """Restart policy of one backend's workers: a cap per time window, with backoff.
+
+    A worker that dies is replaced at once the first time within ``window`` seconds, then
+    after 0.5, 1, 2, ... s (at most 30 s); dying more than ``max_restarts`` times within
+    ``window`` seconds stops the run with :class:`WorkerFailure`.
+    """
+
+    def __init__(self, n_workers: int, max_restarts: int = 10, window: float = 600.0) -> None:
+        self.max_restarts = int(max_restarts)
+        self.window = float(window)
+        self.deaths: list[collections.deque[float]] = [collections.deque() for _ in range(n_workers)]
+
+    def died(self, k: int, reason: str) -> float:
+        """Record a death of worker ``k``; returns the delay before its replacement starts."""
+        now = time.monotonic()
+        d = self.deaths[k]
+        d.append(now)
+        while d and now - d[0] > self.window:
+            d.popleft()
+        if len(d) > self.max_restarts:
+            raise WorkerFailure(
+                f"worker {k} died {len(d)} times within {self.window:g} s (restart cap {self.max_restarts}); "
+                f"last: {reason}"
+            )
+        return 0.0 if len(d) == 1 else min(30.0, 0.5 * 2.0 ** (len(d) - 2))
 
 
 class WorkerBackend:
@@ -48,6 +89,10 @@ class WorkerBackend:
         n_params: int,
         ring_capacity: int = 4096,
         lockstep: bool = False,
+        generation: int = 0,
+        max_restarts: int = 10,
+        restart_window: float = 600.0,
+        step_timeout: float = 0.0,
     ) -> None:
         self.env_spec = env_spec
         self.env_info = env_info
@@ -62,6 +107,10 @@ class WorkerBackend:
         self.restarts = [0] * self.n_workers
         self.released = np.zeros(self.n_workers, dtype=np.int64)  # lock-step permits handed out
         self.received = np.zeros(self.n_workers, dtype=np.int64)  # transitions drained per worker
+        self.generation = int(generation)
+        self.supervisor = Supervisor(self.n_workers, max_restarts, restart_window)
+        self.step_timeout = float(step_timeout)
+        self.timeouts = [0] * self.n_workers  # workers killed for a step past step_timeout
         self._closed = False
 
     def _setup(self, k: int) -> WorkerSetup:
@@ -71,7 +120,7 @@ class WorkerBackend:
             self.env_spec,
             self.env_info,
             self.actor_spec,
-            worker_seed(self.seed, k, self.restarts[k]),
+            worker_seed(self.seed, k, self.restarts[k], self.generation),
             max(0, self.random_steps_per_worker - int(self.received[k])),
         )
 
@@ -88,12 +137,16 @@ class LocalBackend(WorkerBackend):
         self.ctx = mp.get_context("spawn")
         self.rings = [TransitionRing(self.ctx, self.dtype, self.ring_capacity) for _ in range(self.n_workers)]
         self.weights = WeightBoard(self.ctx, self.n_params)
-        self.stop_event = self.ctx.Event()
+        self.stop_event = StopFlag(self.ctx)
         self.stats_raw = self.ctx.RawArray("d", self.n_workers * N_STATS)
         self.stats = np.frombuffer(self.stats_raw, dtype=np.float64).reshape(self.n_workers, N_STATS)
-        self.fault_queue = self.ctx.Queue(maxsize=10_000)
+        # one message ring per worker: nothing a dying worker holds is shared with another
+        self.fault_rings = [MessageRing(self.ctx) for _ in range(self.n_workers)]
         self.permits: list[Any] = [None] * self.n_workers
         self.procs: list[Any] = [None] * self.n_workers
+        self._respawn_at: dict[int, float] = {}  # worker -> monotonic time of its replacement
+        self._last_fault = [""] * self.n_workers
+        self._notes: list[tuple[int, str]] = []
 
     # ------------------------------------------------------------------ life cycle
     def _spawn(self, k: int, outstanding: int = 0) -> None:
@@ -104,30 +157,63 @@ class LocalBackend(WorkerBackend):
             weights=self.weights,
             stop=self.stop_event,
             stats=self.stats_raw,
-            faults=self.fault_queue,
+            faults=self.fault_rings[k],
             permits=self.permits[k],
         )
-        args = (self._setup(k), channels, os.getpid())
-        proc = self.ctx.Process(target=worker_main, args=args, name=f"aptrl-worker-{k}", daemon=True)
-        with single_threaded_children():
-            proc.start()
-        self.procs[k] = proc
+        self.procs[k] = start_child(
+            self.ctx, "aptrl.training.worker:worker_main", (self._setup(k),), (channels, os.getpid()),
+            name=f"aptrl-worker-{k}",
+        )
 
     def start(self) -> None:
         for k in range(self.n_workers):
             self._spawn(k)
 
     def check_health(self) -> list[int]:
-        """Replace workers that died; returns their ids. Training never hangs on a dead worker."""
+        """Replace workers that died (after the supervisor's backoff); kill a worker whose
+        env step hangs past ``step_timeout``; returns the ids replaced now. Training never
+        hangs on a dead worker; :class:`WorkerFailure` past the restart cap."""
         replaced: list[int] = []
         if self.stop_event.is_set():
             return replaced
+        now = time.monotonic()
+        wall = time.time()
         for k, proc in enumerate(self.procs):
-            if proc is not None and proc.exitcode is not None:
+            if proc is None:
+                continue
+            if proc.exitcode is None:
+                started = self.stats[k, STAT_STEP_START]
+                if self.step_timeout > 0 and started > 0 and wall - started > self.step_timeout:
+                    self.timeouts[k] += 1
+                    msg = f"env step running for {wall - started:.1f} s, past step_timeout {self.step_timeout:g} s"
+                    self._notes.append((k, f"worker {k}: {msg}; killed (timeout {self.timeouts[k]})"))
+                    self._last_fault[k] = f"env step past step_timeout ({self.step_timeout:g} s)"
+                    proc.kill()
+                    proc.join(5.0)
+                else:
+                    continue
+            if proc.exitcode is None:  # not dead yet after the kill: look again next time
+                continue
+            self._collect()  # its last messages (the traceback of a crash)
+            code = proc.exitcode
+            reason = f"exit code {code}" if code >= 0 else f"killed by {signal.Signals(-code).name}"
+            if self._last_fault[k]:
+                reason += f"; last message: {self._last_fault[k]}"
+            self.procs[k] = None
+            self.stats[k, STAT_STEP_START] = 0.0
+            delay = self.supervisor.died(k, reason)
+            self._respawn_at[k] = now + delay
+            if delay > 0:
+                self._notes.append((k, f"worker {k} died ({reason}); replacing it in {delay:g} s"))
+        for k, at in list(self._respawn_at.items()):
+            if now >= at:
+                del self._respawn_at[k]
                 self.restarts[k] += 1
+                # lock-step permits released and not yet stepped; rows of the dead worker
+                # still in its ring are kept (they are drained)
+                owed = int(self.released[k] - self.received[k] - self.rings[k].head() + self.rings[k].tail())
+                self._spawn(k, outstanding=max(0, owed))
                 replaced.append(k)
-                outstanding = int(self.released[k] - self.received[k] - self.rings[k].head() + self.rings[k].tail())
-                self._spawn(k, outstanding=max(0, outstanding))
         return replaced
 
     def close(self, timeout: float = 10.0) -> None:
@@ -147,10 +233,7 @@ class LocalBackend(WorkerBackend):
             if proc is not None and proc.is_alive():
                 proc.kill()
                 proc.join(2.0)
-        # drain the fault queue so its feeder thread can exit
         self.faults()
-        self.fault_queue.close()
-        self.fault_queue.join_thread()
 
     # ------------------------------------------------------------------ data path
     def drain(self) -> np.ndarray:
@@ -170,13 +253,17 @@ class LocalBackend(WorkerBackend):
                 self.permits[k].release()
             self.released[k] += steps
 
+    def _collect(self) -> None:
+        for ring in self.fault_rings:
+            for k, msg in ring.drain():
+                self._last_fault[k] = msg
+                self._notes.append((k, msg))
+
     def faults(self) -> list[tuple[int, str]]:
-        out = []
-        while True:
-            try:
-                out.append(self.fault_queue.get_nowait())
-            except (queue.Empty, OSError, ValueError):
-                return out
+        """Fault messages of the workers and of the supervision since the last call."""
+        self._collect()
+        out, self._notes = self._notes, []
+        return out
 
     def worker_stats(self) -> np.ndarray:
         return self.stats.copy()

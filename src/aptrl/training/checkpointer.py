@@ -1,31 +1,252 @@
-"""Checkpoints of a run: the learner's state and the replay buffer in ``checkpoints/``."""
+"""Checkpoints of a run: versioned run-state directories and an append-only replay buffer.
+
+Layout of ``RUN_DIR/checkpoints/``::
+
+    state-000007/        the newest run state
+        state.pt         learner state: agent, optimisers, RNGs (tensors and plain values only,
+                         read with ``torch.load(weights_only=True)``)
+        meta.json        format version, config, counters, the buffer segments it covers,
+                         and the size and SHA-256 of every file it relies on
+    state-000006/        the previous one, kept in case the newest cannot be read
+    buffer/
+        seg-000000.npy   transitions, appended once per checkpoint (only the new ones)
+        seg-000001.npy   ...
+
+A state directory is written under a temporary name, every file fsynced, then renamed
+(an atomic step on POSIX file systems) and the parent directory fsynced: a checkpoint is
+either complete or absent, never half-written. A kill between writing a segment and its
+state leaves a segment that no state lists; it is overwritten by the next one.
+:meth:`Checkpointer.load` checks sizes and checksums and falls back to the previous
+state, naming the file that failed.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+
+FORMAT = 2
+"""Version of this layout; a checkpoint of another format is refused."""
+
+
+class CheckpointError(ValueError):
+    """No usable checkpoint: every state directory failed its checks (each one named)."""
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _test_kill(point: str) -> None:
+    """``APTRL_TEST_KILL=point:N:marker``: SIGKILL this process the N-th time it reaches
+    ``point`` (``segment``: a buffer segment written, its state not yet), once per marker
+    file. For tests that kill a run at a deterministic moment of a checkpoint."""
+    spec = os.environ.get("APTRL_TEST_KILL")
+    if not spec:
+        return
+    name, n, marker = spec.split(":", 2)
+    if name != point:
+        return
+    counts = _test_kill.__dict__.setdefault("counts", {})
+    counts[point] = counts.get(point, 0) + 1
+    if counts[point] == int(n):
+        try:  # once per marker, whichever process gets here first
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 class Checkpointer:
-    """Writes and reads the run state of one run folder."""
+    """Writes and reads the run state of one run folder (``RUN_DIR/checkpoints``).
 
-    def __init__(self, directory: Path) -> None:
+    Args:
+        directory: the ``checkpoints`` folder.
+        capacity: replay buffer capacity: segments wholly older than the last ``capacity``
+            transitions of the previous state are deleted.
+    """
+
+    def __init__(self, directory: Path, capacity: int) -> None:
         self.dir = Path(directory)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        self.buffer_dir = self.dir / "buffer"
+        self.buffer_dir.mkdir(parents=True, exist_ok=True)
+        self.capacity = int(capacity)
+        for tmp in self.dir.glob(".state-*.tmp"):  # a checkpoint killed while it was written
+            shutil.rmtree(tmp, ignore_errors=True)
+        self.segments: list[dict[str, Any]] = []  # of the newest state: name, start, count, sha256
+        self.version = 0
+        self.errors: list[str] = []  # states skipped by the last load, with the reason
 
-    def exists(self) -> bool:
+    # ------------------------------------------------------------------ queries
+    def states(self) -> list[Path]:
+        """State directories, newest first."""
+        return sorted(self.dir.glob("state-[0-9]*"), reverse=True)
+
+    def legacy(self) -> bool:
+        """A checkpoint of the first format (``checkpoint.pt`` + ``buffer.npz``)."""
         return (self.dir / "checkpoint.pt").exists()
 
-    def save(self, state: dict[str, Any], buffer: Any) -> Path:
-        tmp = self.dir / "checkpoint.pt.tmp"
-        torch.save(state, tmp)
-        tmp.replace(self.dir / "checkpoint.pt")
-        buffer.save(self.dir / "buffer.npz")
-        return self.dir / "checkpoint.pt"
+    # ------------------------------------------------------------------ writing
+    def save(self, state: dict[str, Any], meta: dict[str, Any], new_records: np.ndarray) -> Path:
+        """Append ``new_records`` as a segment, then write ``state`` (``torch.save``) and
+        ``meta`` (JSON) as the next state directory; keep the previous one."""
+        segments = list(self.segments)
+        start = segments[-1]["start"] + segments[-1]["count"] if segments else 0
+        if len(new_records):
+            name = f"seg-{len(segments):06d}.npy"
+            path = self.buffer_dir / name
+            tmp = path.with_name(name + ".tmp")
+            with tmp.open("wb") as f:
+                np.save(f, new_records, allow_pickle=False)
+                f.flush()
+                os.fsync(f.fileno())
+            tmp.replace(path)
+            _fsync_dir(self.buffer_dir)
+            segments.append({"name": name, "start": start, "count": len(new_records), "sha256": _sha256(path),
+                             "bytes": path.stat().st_size})
+            _test_kill("segment")
+        version = self.version + 1
+        final = self.dir / f"state-{version:06d}"
+        tmp_dir = self.dir / f".state-{version:06d}.tmp"
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+        tmp_dir.mkdir()
+        with (tmp_dir / "state.pt").open("wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        full_meta = {
+            "format": FORMAT,
+            **meta,
+            "segments": segments,
+            "files": {"state.pt": {"bytes": (tmp_dir / "state.pt").stat().st_size,
+                                   "sha256": _sha256(tmp_dir / "state.pt")}},
+        }
+        with (tmp_dir / "meta.json").open("w") as f:
+            json.dump(full_meta, f, indent=1, default=str)
+            f.flush()
+            os.fsync(f.fileno())
+        _fsync_dir(tmp_dir)
+        if final.exists():  # left by a run that was resumed from an older state
+            shutil.rmtree(final)
+        tmp_dir.rename(final)
+        _fsync_dir(self.dir)
+        self.segments, self.version = segments, version
+        self._prune()
+        return final
 
-    def load(self, buffer: Any) -> dict[str, Any]:
-        state = torch.load(self.dir / "checkpoint.pt", map_location="cpu", weights_only=False)
-        buffer.load(self.dir / "buffer.npz")
-        return state
+    def _prune(self) -> None:
+        """Keep the newest two states; delete segments neither of them needs."""
+        states = self.states()
+        for old in states[2:]:
+            shutil.rmtree(old, ignore_errors=True)
+        keep_from = None
+        for path in states[:2]:
+            try:
+                meta = json.loads((path / "meta.json").read_text())
+            except (OSError, ValueError):
+                continue
+            total = sum(s["count"] for s in meta["segments"])
+            first = max(0, total - self.capacity)
+            keep_from = first if keep_from is None else min(keep_from, first)
+        if keep_from is None:
+            return
+        for seg in self.segments:
+            if seg["start"] + seg["count"] <= keep_from:
+                (self.buffer_dir / seg["name"]).unlink(missing_ok=True)
+
+    # ------------------------------------------------------------------ reading
+    def load(self) -> tuple[dict[str, Any], dict[str, Any], np.ndarray] | None:
+        """The newest state that passes its checks: ``(state, meta, records)`` with the last
+        ``capacity`` transitions it covers, oldest first; ``None`` when there is none at all.
+
+        A state that fails (a missing, truncated or corrupt file) is skipped with its reason
+        in :attr:`errors`; :class:`CheckpointError` when every one fails.
+        """
+        if self.legacy():
+            raise CheckpointError(
+                f"{self.dir / 'checkpoint.pt'} is a checkpoint of format 1 (aptrl before run-state "
+                f"directories); this version reads format {FORMAT} and cannot resume it"
+            )
+        self.errors = []
+        states = self.states()
+        if not states:
+            return None
+        for path in states:
+            try:
+                state, meta, records = self._load_one(path)
+            except (CheckpointError, OSError, ValueError, KeyError, RuntimeError, EOFError) as exc:
+                self.errors.append(str(exc))
+                continue
+            self.segments = meta["segments"]
+            self.version = int(path.name.split("-")[1])
+            return state, meta, records
+        raise CheckpointError("no usable checkpoint in " + str(self.dir) + ": " + "; ".join(self.errors))
+
+    def _load_one(self, path: Path) -> tuple[dict[str, Any], dict[str, Any], np.ndarray]:
+        meta_path = path / "meta.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint file {meta_path} is missing, truncated or corrupt ({exc})") from exc
+        if meta.get("format") != FORMAT:
+            raise CheckpointError(
+                f"checkpoint {path} has format {meta.get('format')!r}; this version reads format {FORMAT}"
+            )
+        for name, info in meta["files"].items():
+            self._check(path / name, info)
+        try:
+            state = torch.load(path / "state.pt", map_location="cpu", weights_only=True)
+        except Exception as exc:  # the unpickler's errors have many types
+            raise CheckpointError(f"checkpoint file {path / 'state.pt'} cannot be read ({exc})") from exc
+        parts: list[np.ndarray] = []
+        have = 0
+        for seg in reversed(meta["segments"]):  # only the last `capacity` transitions are needed
+            if have >= self.capacity:
+                break
+            seg_path = self.buffer_dir / seg["name"]
+            self._check(seg_path, seg)
+            part = np.load(seg_path, allow_pickle=False)
+            if len(part) != seg["count"]:
+                raise CheckpointError(
+                    f"buffer segment {seg_path} holds {len(part)} transitions, expected {seg['count']}"
+                )
+            parts.append(part)
+            have += len(part)
+        records = np.concatenate(parts[::-1]) if parts else np.empty(0)
+        if len(records) > self.capacity:
+            records = records[-self.capacity :]
+        return state, meta, records
+
+    @staticmethod
+    def _check(path: Path, info: dict[str, Any]) -> None:
+        if not path.exists():
+            raise CheckpointError(f"checkpoint file {path} is missing")
+        size = path.stat().st_size
+        if size != info["bytes"]:
+            raise CheckpointError(f"checkpoint file {path} is truncated or corrupt ({size} bytes, expected "
+                                  f"{info['bytes']})")
+        if _sha256(path) != info["sha256"]:
+            raise CheckpointError(f"checkpoint file {path} is corrupt (its SHA-256 does not match)")

@@ -141,8 +141,17 @@ class TrainConfig:
     """Log-space standard deviation of the simulated step latency (heterogeneous step times)."""
     metrics_interval: float = 2.0
     """Seconds between two rows of metrics.csv."""
-    checkpoint_interval: float = 600.0
-    """Seconds between two checkpoints (one is always written at the end and on interrupt)."""
+    checkpoint_interval: float = 60.0
+    """Seconds between two checkpoints (one is always written at the end and on interrupt). A checkpoint
+    writes the transitions that came since the last one (an append-only buffer segment) and the learner's
+    state; a run killed outright loses at most this interval's transitions."""
+    step_timeout: float = 0.0
+    """Seconds an env step may run before its worker is killed and replaced (counted); 0: no limit."""
+    max_restarts: int = 10
+    """A worker that dies more than this many times within ``restart_window`` seconds stops the run with an
+    error naming it and its last message (replacements back off: 0, 0.5, 1, 2, ... s, at most 30 s)."""
+    restart_window: float = 600.0
+    """Seconds over which ``max_restarts`` counts a worker's deaths."""
     learner_threads: int = 0
     """Torch threads of the learner process (0 = the cores left after workers and evaluator, at least 1);
     workers always use one thread."""
@@ -192,6 +201,12 @@ class TrainConfig:
             raise ConfigError(f"metrics_interval must be > 0, got {self.metrics_interval}")
         if not self.checkpoint_interval > 0:
             raise ConfigError(f"checkpoint_interval must be > 0, got {self.checkpoint_interval}")
+        if not (self.step_timeout >= 0 and math.isfinite(self.step_timeout)):
+            raise ConfigError(f"step_timeout must be a finite number >= 0 seconds (0: none), got {self.step_timeout}")
+        if self.max_restarts < 0:
+            raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
+        if not self.restart_window > 0:
+            raise ConfigError(f"restart_window must be > 0 seconds, got {self.restart_window}")
         if self.learner_threads < 0:
             raise ConfigError(f"learner_threads must be >= 0, got {self.learner_threads}")
         if self.ring_capacity < 2:

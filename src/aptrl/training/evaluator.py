@@ -9,6 +9,7 @@ models training-time cost, not the policy's quality.
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import queue
 import signal
@@ -159,6 +160,8 @@ class EvalSetup:
 
 
 def evaluator_main(setup: EvalSetup, requests: Any, results: Any) -> None:
+    """Process entry point (started by :func:`aptrl.processes.start_child`: it dies with the
+    learner, so it never waits for requests that cannot come)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     import torch
 
@@ -179,30 +182,56 @@ def evaluator_main(setup: EvalSetup, requests: Any, results: Any) -> None:
             meta = {"interactions": req.interactions, "updates": req.updates, "version": req.version}
             path = Path(setup.episodes_dir) / f"eval_{req.index:05d}.npz"
             save_episodes(path, episodes, info.physics_keys, meta)
-        results.put((req, summary))
+        # the result travels without the weights: a small message, written in one piece
+        results.put((dataclasses.replace(req, weights=np.zeros(0, np.float32)), summary))
     env.close()
 
 
 class Evaluator:
-    """Owns the evaluator process; at most one evaluation runs, the latest request waits."""
+    """Owns the evaluator process; at most one evaluation runs, the latest request waits.
 
-    def __init__(self, setup: EvalSetup) -> None:
-        from aptrl.processes import single_threaded_children
+    An evaluator process that dies is restarted (``restarts`` counts it) with fresh queues,
+    and the evaluation it was running is submitted again; more than ``max_restarts``
+    deaths fail the run.
+    """
 
-        ctx = mp.get_context("spawn")
-        self.requests = ctx.Queue()
-        self.results = ctx.Queue()
-        self.proc = ctx.Process(
-            target=evaluator_main,
-            args=(setup, self.requests, self.results),
-            name="aptrl-evaluator",
-            daemon=True,
-        )
-        with single_threaded_children():
-            self.proc.start()
+    def __init__(self, setup: EvalSetup, max_restarts: int = 10) -> None:
+        self.setup = setup
+        self.max_restarts = int(max_restarts)
+        self.ctx = mp.get_context("spawn")
         self.busy = False
+        self.running: EvalRequest | None = None
         self.waiting: EvalRequest | None = None
         self.skipped = 0
+        self.restarts = 0
+        self.last_exit: int | None = None
+        self._start()
+
+    def _start(self) -> None:
+        from aptrl.processes import start_child
+
+        # new queues each time: a process killed while it read or wrote a message leaves
+        # a queue that cannot be trusted
+        self.requests = self.ctx.Queue()
+        self.results = self.ctx.Queue()
+        self.proc: Any = start_child(
+            self.ctx, "aptrl.training.evaluator:evaluator_main", (self.setup,), (self.requests, self.results),
+            name="aptrl-evaluator",
+        )
+
+    def _restart(self) -> None:
+        self.last_exit = self.proc.exitcode
+        self.restarts += 1
+        if self.restarts > self.max_restarts:
+            raise RuntimeError(
+                f"the evaluator process died {self.restarts} times (last exit code {self.last_exit}); giving up"
+            )
+        for q in (self.requests, self.results):
+            q.cancel_join_thread()
+            q.close()
+        self._start()
+        if self.running is not None:
+            self.requests.put(self.running)
 
     def submit(self, req: EvalRequest) -> None:
         """Queue an evaluation; if one is running, this replaces any that is still waiting."""
@@ -212,32 +241,41 @@ class Evaluator:
             self.waiting = req
             return
         self.requests.put(req)
+        self.running = req
         self.busy = True
 
     def poll(self, timeout: float = 0.0) -> list[tuple[EvalRequest, dict[str, float]]]:
-        """Finished evaluations; waits up to ``timeout`` seconds for each (0: don't wait)."""
+        """Finished evaluations; waits up to ``timeout`` seconds for each (0: don't wait).
+        A dead evaluator process is restarted here."""
         done = []
         while self.busy:
             try:
                 item = self.results.get(timeout=timeout) if timeout > 0 else self.results.get_nowait()
             except queue.Empty:
                 if not self.proc.is_alive():
-                    raise RuntimeError("the evaluator process died") from None
+                    self._restart()
                 break
             done.append(item)
             self.busy = False
+            self.running = None
             if self.waiting is not None:
                 self.requests.put(self.waiting)
+                self.running = self.waiting
                 self.waiting = None
                 self.busy = True
         return done
 
     def drain(self, timeout: float = 600.0) -> list[tuple[EvalRequest, dict[str, float]]]:
         """Wait for everything submitted (used at the end of training)."""
+        import time
+
         done = []
+        deadline = time.monotonic() + timeout
         while self.busy:
-            got = self.poll(timeout=timeout)
-            if not got:
+            got = self.poll(timeout=1.0)  # short waits: a dead evaluator is seen and restarted
+            if got:
+                deadline = time.monotonic() + timeout
+            elif time.monotonic() > deadline:
                 raise RuntimeError(f"evaluation did not finish within {timeout} s")
             done.extend(got)
         return done
@@ -248,4 +286,7 @@ class Evaluator:
             self.proc.join(10.0)
         if self.proc.is_alive():
             self.proc.terminate()
+            self.proc.join(2.0)
+        if self.proc.is_alive():
+            self.proc.kill()
             self.proc.join(2.0)

@@ -52,7 +52,7 @@ import numpy as np
 from aptrl.processes import SINGLE_THREAD_ENV
 from aptrl.replay.transport import RowLayout
 from aptrl.training.backends import WorkerBackend
-from aptrl.training.worker import N_STATS, STAT_EPISODES, STAT_FAULTS, WorkerChannels, WorkerSetup
+from aptrl.training.worker import N_STATS, STAT_EPISODES, STAT_FAULTS, STAT_STEP_START, WorkerChannels, WorkerSetup
 
 try:  # optional dependency: pip install 'aptrl[ray]'
     import ray
@@ -282,6 +282,15 @@ class RayBackend(WorkerBackend):
         replaced: list[int] = []
         if self._closed:
             return replaced
+        if self.step_timeout > 0:  # the actor's stats come with each take (another actor thread)
+            wall = time.time()  # node clocks are assumed to agree to well under step_timeout
+            for k, started in enumerate(self.stats[:, STAT_STEP_START]):
+                if started > 0 and wall - started > self.step_timeout and self.actors[k] is not None:
+                    self.timeouts[k] += 1
+                    self._faults.append((k, f"worker {k}: env step running for {wall - started:.1f} s, past "
+                                            f"step_timeout {self.step_timeout:g} s; killed"))
+                    self.stats[k, STAT_STEP_START] = 0.0
+                    ray.kill(self.actors[k])
         ended, _ = ray.wait([r for r in self.runs if r is not None], num_returns=len(self.runs), timeout=0)
         ended_ids = {ref.hex() for ref in ended}
         for k, run in enumerate(self.runs):
@@ -295,6 +304,7 @@ class RayBackend(WorkerBackend):
             except Exception as exc:  # RayActorError, RayTaskError: the reason for the log
                 message = _reason(exc)
             self._faults.append((k, f"worker {k} ended ({message})"))
+            self.supervisor.died(k, message)  # WorkerFailure past the restart cap
             try:
                 ray.kill(self.actors[k])
             except Exception:  # already gone

@@ -64,6 +64,10 @@ class RunState:
     eval_index: int = 0
     last_eval_interactions: int = -1
     restarts: int = 0
+    step_timeouts: int = 0
+    evaluator_restarts: int = 0
+    generation: int = 0
+    """Segments of the run: 0 for the first, +1 per resume (new worker seeds for each)."""
 
 
 class Runner:
@@ -111,10 +115,15 @@ class Runner:
             "actor_spec": agent.actor_spec(),
             "n_workers": self.n_workers,
             "seed": cfg.seed,
-            "random_steps": cfg.schedule.random_steps,
+            # a resumed run does not repeat the random-action phase it already had
+            "random_steps": max(0, cfg.schedule.random_steps - self.learner.interactions),
             "n_params": agent.actor_flat_weights().size,
             "ring_capacity": cfg.ring_capacity,
             "lockstep": cfg.strategy in ("st", "spt"),
+            "generation": self.state.generation,
+            "max_restarts": cfg.max_restarts,
+            "restart_window": cfg.restart_window,
+            "step_timeout": cfg.step_timeout,
         }
         if cfg.backend == "ray":
             from aptrl.training.ray_backend import RayBackend
@@ -137,13 +146,23 @@ class Runner:
             )
         )
 
+    def write_pids(self) -> None:
+        """``workers.json``: the processes of the run (for operators and the no-orphan tests)."""
+        self.run_dir.write_json(
+            "workers.json",
+            {"learner": os.getpid(), "workers": self.backend.pids(), "evaluator": self.evaluator.proc.pid},
+        )
+
     def publish(self, flat: Any, version: int) -> None:
         self.backend.publish(flat, version)
 
     # ------------------------------------------------------------------ resume
-    def restore(self, saved: dict[str, Any]) -> None:
-        """Continue the runner's counters of a checkpoint (``saved["runner"]``)."""
+    def restore(self, saved: dict[str, Any], next_eval_index: int) -> None:
+        """Continue the runner's counters of a checkpoint (its ``meta["runner"]``); the
+        evaluation index goes on from the last evaluation row kept."""
         self.state = RunState(**saved)
+        self.state.generation += 1
+        self.state.eval_index = next_eval_index
         every = self.cfg.eval.every
         self._next_eval = (self.learner.interactions // every + 1) * every if every > 0 else math.inf
         self._next_checkpoint = self.state.wall_time + self.cfg.checkpoint_interval
@@ -151,25 +170,43 @@ class Runner:
     # ------------------------------------------------------------------ housekeeping
     def housekeeping(self, force_metrics: bool = False) -> None:
         log = self.telemetry.log
-        for k in self.backend.check_health():
+        timeouts = sum(self.backend.timeouts)
+        replaced = self.backend.check_health()
+        for k in replaced:
             self.state.restarts += 1
             log(f"worker {k} died and was replaced (restart {self.backend.restarts[k]})")
+        self.state.step_timeouts += sum(self.backend.timeouts) - timeouts
         for _, msg in self.backend.faults():
             log(f"fault: {msg}")
+        evaluator_restarts = self.evaluator.restarts
         if self.learner.interactions >= self._next_eval:
             self.submit_eval()
             self._next_eval += self.cfg.eval.every
         self.telemetry.write_evals(self.evaluator.poll())
+        if self.evaluator.restarts > evaluator_restarts:
+            self.state.evaluator_restarts += self.evaluator.restarts - evaluator_restarts
+            log(f"the evaluator process died (exit code {self.evaluator.last_exit}) and was restarted "
+                f"(restart {self.evaluator.restarts}); its evaluation runs again")
+        if replaced or self.evaluator.restarts > evaluator_restarts:
+            self.write_pids()
         if force_metrics or self.telemetry.due():
             self.write_metrics()
         now = self.telemetry.now()
         if now >= self._next_checkpoint:
-            self.checkpoint()
             self._next_checkpoint = now + self.cfg.checkpoint_interval
+            try:
+                self.checkpoint()
+            except OSError as exc:  # a full disk, say: training goes on, the next one retries
+                log(f"checkpoint failed ({exc}); retrying in {self.cfg.checkpoint_interval:g} s")
 
     def write_metrics(self) -> None:
         self.telemetry.write_metrics(
-            self.learner, self.backend.worker_stats(), self.state.restarts, self.evaluator.skipped
+            self.learner,
+            self.backend.worker_stats(),
+            self.state.restarts,
+            self.evaluator.skipped,
+            self.state.step_timeouts,
+            self.state.evaluator_restarts,
         )
 
     def submit_eval(self) -> None:
@@ -189,14 +226,27 @@ class Runner:
         self.state.last_eval_interactions = learner.interactions
 
     def checkpoint(self) -> Path:
-        """Learner state, runner counters and replay buffer (:class:`Checkpointer`)."""
+        """Learner state, runner counters, log row counts and the transitions new since the
+        last checkpoint (:class:`Checkpointer`); never a copy of the whole buffer."""
+        from aptrl import __version__
+
+        learner = self.learner
         self.state.wall_time = self.telemetry.now()
-        state = self.learner.state_dict()
-        state["runner"] = dict(vars(self.state))
-        state["config"] = self.resolved_config
-        state["eval_index"] = self.state.eval_index
-        state["wall_time"] = self.state.wall_time
-        return self.checkpointer.save(state, self.learner.buffer)
+        meta = {
+            "aptrl_version": __version__,
+            "config": self.resolved_config,
+            "interactions": learner.interactions,
+            "updates": learner.updates,
+            "wall_time": self.state.wall_time,
+            "runner": dict(vars(self.state)),
+            "telemetry": self.telemetry.counts(),
+        }
+        new = learner.take_unflushed()
+        try:
+            return self.checkpointer.save(learner.state_dict(), meta, new)
+        except BaseException:
+            learner.unflushed.insert(0, new)  # not written: the next checkpoint writes them
+            raise
 
     def budget_left(self) -> bool:
         """Interactions still to collect and wall time (``time_limit``) still left."""
@@ -227,7 +277,7 @@ class Runner:
             signal.signal(signal.SIGINT, signal.default_int_handler)
             learner.publish()  # version 0: workers act with the initial policy after the random phase
             self.backend.start()
-            self.run_dir.write_json("workers.json", {"learner": os.getpid(), "workers": self.backend.pids()})
+            self.write_pids()
             telemetry.log(
                 f"training {cfg.env} with {cfg.strategy.upper()} x{self.n_workers} ({cfg.algo}), "
                 f"{cfg.interactions} interactions -> {self.run_dir.path}"

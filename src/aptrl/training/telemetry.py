@@ -39,6 +39,8 @@ METRIC_COLUMNS = [
     "train_return",
     "faults",
     "worker_restarts",
+    "step_timeouts",
+    "evaluator_restarts",
     "eval_skipped",
     "stage",
 ]
@@ -119,7 +121,15 @@ class Telemetry:
             self.latest_test_return = float(row["test_return"])
             self._tb_scalars({"eval/" + k: v for k, v in summary.items()}, req.interactions)
 
-    def write_metrics(self, learner: Learner, stats: np.ndarray, restarts: int, eval_skipped: int) -> None:
+    def write_metrics(
+        self,
+        learner: Learner,
+        stats: np.ndarray,
+        restarts: int,
+        eval_skipped: int,
+        step_timeouts: int = 0,
+        evaluator_restarts: int = 0,
+    ) -> None:
         now = self.now()
         last = self._last_row
         dt = max(now - last["t"], 1e-9)
@@ -155,6 +165,8 @@ class Telemetry:
             "train_return": float(returns.mean()) if returns.size else math.nan,
             "faults": int(stats[:, STAT_FAULTS].sum()),
             "worker_restarts": restarts,
+            "step_timeouts": step_timeouts,
+            "evaluator_restarts": evaluator_restarts,
             "eval_skipped": eval_skipped,
             "stage": learner.stage_name(),
             **learner.last_agent_metrics,

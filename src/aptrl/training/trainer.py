@@ -55,25 +55,50 @@ class Trainer:
             "physics_keys": list(info.physics_keys),
         }
         self.resolved_config = resolved
+        path = Path(out)
+        self.checkpointer = Checkpointer(path / "checkpoints", cfg.buffer_size)
+        loaded = None
+        restart_message = ""
+        if (path / "config.json").exists():
+            loaded = self.checkpointer.load()  # CheckpointError when no state passes its checks
+            if loaded is None:
+                # killed before its first checkpoint: nothing to continue, its logs describe
+                # nothing that is kept; start it again in its own folder
+                restart_message = (
+                    f"run folder {path} holds a run that was stopped before its first checkpoint: "
+                    f"starting it again from the beginning"
+                )
+                _clear_run(path)
+                resume = False
+            elif not resume:
+                raise FileExistsError(f"run folder {path} already holds a run; choose another --out (or resume it)")
+        elif resume:
+            raise FileNotFoundError(f"{path} has no checkpoint to resume from")
         self.run_dir = RunDir(out, resolved, resume=resume)
         self.telemetry = Telemetry(cfg, self.run_dir)
-        self.checkpointer = Checkpointer(self.run_dir.checkpoints)
+        if restart_message:
+            self.telemetry.log(restart_message)
         self.runner: Runner = RUNNERS[cfg.strategy](
             cfg, self.learner, self.telemetry, self.checkpointer, self.run_dir, self.env_spec, info,
             self.n_workers, resolved,
         )
-        if resume:
-            self._restore()
+        if loaded is not None:
+            self._restore(*loaded)
 
-    def _restore(self) -> None:
-        """Load ``checkpoints/`` of this run folder and continue its counters and logs."""
-        if not self.checkpointer.exists():
-            raise FileNotFoundError(f"{self.run_dir.path} has no checkpoint to resume from")
-        state = self.checkpointer.load(self.learner.buffer)
-        self.learner.agent.load_state_dict(state["agent"])
-        if self.learner.reward_schedule is not None:
-            self.learner.stage = self.learner.reward_schedule.stage(self.learner.interactions)
-        self.runner.restore(state["runner"])
+    def _restore(self, state: dict[str, Any], meta: dict[str, Any], records: Any) -> None:
+        """Continue from a checkpoint: learner, counters, RNGs; logs cut back to it."""
+        for error in self.checkpointer.errors:
+            self.telemetry.log(f"skipped a checkpoint: {error}; using the previous one")
+        check_compatible(meta["config"], self.resolved_config, self.checkpointer.dir)
+        self.learner.load_state_dict(state, records)
+        counts = meta["telemetry"]
+        next_eval = self.telemetry.cut_to(counts["metrics_rows"], counts["eval_rows"])
+        self.runner.restore(meta["runner"], next_eval)
+        self.telemetry.log(
+            f"resuming from {self.checkpointer.states()[0].name if not self.checkpointer.errors else 'an older state'}"
+            f": {self.learner.interactions} interactions, {self.learner.updates} updates, "
+            f"{meta['wall_time']:.1f} s; logs cut back to it"
+        )
 
     # the components, for tests and callers of the library
     @property
@@ -94,6 +119,62 @@ class Trainer:
     def run(self) -> TrainResult:
         """Run the configured strategy to the interaction budget, or until interrupted."""
         return self.runner.run()
+
+
+# Fields a resumed run may change; every other one must equal the checkpoint's.
+RESUMABLE_CHANGES = frozenset(
+    {
+        "interactions", "time_limit", "out", "progress", "reward", "checkpoint_interval", "metrics_interval",
+        "step_timeout", "max_restarts", "restart_window", "learner_threads", "backend", "ray_address",
+        "workers", "ring_capacity", "step_cost", "step_cost_sigma",
+    }
+)
+
+
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            if not prefix and key in RESUMABLE_CHANGES:
+                continue
+            name = f"{prefix}{key}"
+            if key not in a or key not in b:
+                return name
+            found = _first_difference(a[key], b[key], name + ".")
+            if found:
+                return found
+        return None
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        a, b = list(a), list(b)
+    return None if a == b else prefix.rstrip(".")
+
+
+def check_compatible(saved: dict[str, Any], current: dict[str, Any], where: Path) -> None:
+    """Refuse a checkpoint written for another configuration, naming the first field that differs."""
+    field = _first_difference(saved, current)
+    if field is None:
+        return
+
+    def value(d: dict[str, Any]) -> Any:
+        for part in field.split("."):
+            d = d.get(part, "<absent>") if isinstance(d, dict) else "<absent>"
+        return d
+    raise ValueError(
+        f"checkpoint in {where} was written for {field} = {value(saved)!r}, this run has {value(current)!r}; "
+        f"it cannot be resumed with another {field}"
+    )
+
+
+def _clear_run(path: Path) -> None:
+    """Remove what a run wrote before its first checkpoint (its folder is reused)."""
+    import shutil
+
+    for name in ("config.json", "metrics.csv", "eval.csv", "status.json", "workers.json"):
+        (path / name).unlink(missing_ok=True)
+    for sub in ("episodes", "tensorboard"):
+        shutil.rmtree(path / sub, ignore_errors=True)
+    shutil.rmtree(path / "checkpoints" / "buffer", ignore_errors=True)
+    (path / "checkpoints" / "buffer").mkdir(parents=True, exist_ok=True)
+
 
 
 def train(cfg: TrainConfig) -> TrainResult:

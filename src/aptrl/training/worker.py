@@ -30,8 +30,19 @@ import numpy as np
 from aptrl.envs.spec import EnvSpec
 
 # Stats slots per worker in the shared stats array (float64, single writer: the worker).
-STAT_ACTIVE, STAT_WAIT, STAT_STEPS, STAT_EPISODES, STAT_FAULTS, STAT_LAST_RETURN, STAT_HEARTBEAT = range(7)
-N_STATS = 7
+(
+    STAT_ACTIVE,
+    STAT_WAIT,
+    STAT_STEPS,
+    STAT_EPISODES,
+    STAT_FAULTS,
+    STAT_LAST_RETURN,
+    STAT_HEARTBEAT,
+    STAT_STEP_START,
+) = range(8)
+N_STATS = 8
+"""``STAT_STEP_START``: wall-clock time (``time.time``) the running ``env.step`` began, 0 between
+steps; the backend's ``step_timeout`` watches it."""
 CHECK_INTERVAL = 0.001  # seconds between two looks at the stop flag, parent and heartbeat
 
 
@@ -93,9 +104,9 @@ class WorkerChannels:
 
     ring: Any  # TransitionRing
     weights: Any  # WeightBoard
-    stop: Any  # Event
+    stop: Any  # StopFlag (is_set)
     stats: Any  # RawArray('d', n_workers * N_STATS)
-    faults: Any  # Queue of (worker_id, message)
+    faults: Any  # MessageRing of (worker_id, message) (put_nowait)
     permits: Any = None  # Semaphore in lock-step mode (SPT), None for APT
 
 
@@ -187,6 +198,7 @@ class EnvWorker:
         action, version = self._act()
         env_action = scale_action(action, self.info)
         t0 = time.perf_counter()
+        self.stats[STAT_STEP_START] = time.time()
         try:
             next_obs, reward, terminated, truncated, info = self.env.step(env_action)
             next_obs = np.asarray(next_obs, dtype=np.float32).ravel()
@@ -203,6 +215,8 @@ class EnvWorker:
             self._report_fault(exc)
             self._build_env()
             return None
+        finally:
+            self.stats[STAT_STEP_START] = 0.0
         duration = time.perf_counter() - t0
         self._obs[:] = self.obs
         self._action[:] = action
@@ -280,13 +294,15 @@ def worker_main(setup: WorkerSetup, channels: WorkerChannels, parent_pid: int) -
     # Ctrl-C reaches the whole process group; only the learner handles it, then stops us
     # through the stop event, so no worker dies halfway through writing a record.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # started by aptrl.processes.child_main: it dies with the learner, however the learner dies
     import torch
 
     torch.set_num_threads(1)
     try:
         EnvWorker(setup, channels).run(parent_pid)
-    except Exception as exc:  # a crash outside env.step (e.g. env construction): report, then die
+    except Exception:  # a crash outside env.step (e.g. env construction): report, then die
         try:
-            channels.faults.put_nowait((setup.worker_id, f"worker {setup.worker_id} crashed: {exc!r}"))
+            tb = traceback.format_exc(limit=8)
+            channels.faults.put_nowait((setup.worker_id, f"worker {setup.worker_id} crashed: {tb.strip()}"))
         finally:
             raise

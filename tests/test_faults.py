@@ -1,0 +1,118 @@
+"""Faults of single processes: a worker SIGKILLed inside a push or a weight read, a worker
+that keeps dying, an env step that hangs, a dead evaluator. Small envs, seconds each."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aptrl.training.backends import WorkerFailure
+from aptrl.training.trainer import Trainer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_training import config, read_csv  # noqa: E402
+
+
+def _state(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return "gone"
+
+
+def _kill_when_paused(marker: Path, killed: list[int], timeout: float = 120.0) -> None:
+    """Wait for a process to stop itself at the marked point, then SIGKILL it from outside."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if marker.exists() and marker.read_text():
+            pid = int(marker.read_text())
+            while _state(pid) not in ("T", "t", "gone") and time.time() < deadline:
+                time.sleep(0.01)
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+            return
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("point", ["push", "weights"])
+def test_worker_killed_inside_push_or_weight_read(tmp_path, monkeypatch, point):
+    """SIGKILL while a worker has a row written but not published (push), or is halfway
+    through copying the weights (weight read): no lock is left held, training goes on,
+    the replacement overwrites the unpublished row, nothing is duplicated."""
+    marker = tmp_path / "paused"
+    # the 40th push, or the 3rd weight read (the first ones come right after the random phase)
+    monkeypatch.setenv("APTRL_TEST_PAUSE", f"{point}:{40 if point == 'push' else 3}:{marker}")
+    killed: list[int] = []
+    watcher = threading.Thread(target=_kill_when_paused, args=(marker, killed), daemon=True)
+    watcher.start()
+    trainer = Trainer(config(tmp_path, strategy="apt", workers=2, interactions=600, step_cost=0.005,
+                             schedule={"learning_starts": 50, "random_steps": 20}))
+    result = trainer.run()
+    watcher.join(5)
+    assert killed, "no worker reached the pause point"
+    assert result.interactions == 600 and not result.interrupted
+    assert sum(trainer.backend.restarts) == 1
+    stored = trainer.buffer.stored()
+    assert len(stored) == 600
+    assert len(np.unique(stored[["worker_id", "wall_time"]])) == len(stored)  # nothing duplicated
+    events = (Path(result.run_dir) / "events.log").read_text()
+    assert "killed by SIGKILL" in events or "died and was replaced" in events
+
+
+def test_restart_cap_stops_the_run_naming_the_worker(tmp_path):
+    cfg = config(tmp_path, env="aptrl/Faulty-v0", env_kwargs={"crash_at": 5}, strategy="apt", workers=1,
+                 interactions=10_000, max_restarts=2, restart_window=120.0)
+    with pytest.raises(WorkerFailure, match=r"worker 0 died 3 times within 120 s .*exit code 17"):
+        Trainer(cfg).run()
+    status = json.loads((tmp_path / "run" / "status.json").read_text())
+    assert status["state"] == "failed" and "worker 0" in status["error"]
+    events = (tmp_path / "run" / "events.log").read_text()
+    assert "replacing it in 0.5 s" in events  # backoff before the second replacement
+
+
+def test_hung_env_step_is_killed_and_counted(tmp_path):
+    marker = tmp_path / "hung"
+    cfg = config(tmp_path, env="aptrl/Faulty-v0", env_kwargs={"hang_at": 60, "hang_marker": str(marker)},
+                 strategy="apt", workers=2, interactions=500, step_cost=0.002, step_timeout=1.0)
+    result = Trainer(cfg).run()
+    assert marker.exists() and result.interactions == 500
+    metrics = read_csv(Path(result.run_dir) / "metrics.csv")
+    assert int(metrics[-1]["step_timeouts"]) == 1 and int(metrics[-1]["worker_restarts"]) == 1
+    assert "past step_timeout 1 s; killed" in (Path(result.run_dir) / "events.log").read_text()
+
+
+def test_dead_evaluator_is_restarted_and_counted(tmp_path):
+    run = tmp_path / "run"
+    killed: list[int] = []
+
+    def kill_evaluator() -> None:
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            try:
+                pid = json.loads((run / "workers.json").read_text())["evaluator"]
+            except (OSError, ValueError, KeyError):
+                time.sleep(0.05)
+                continue
+            time.sleep(0.5)
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    threading.Thread(target=kill_evaluator, daemon=True).start()
+    cfg = config(tmp_path, strategy="apt", workers=2, interactions=800, step_cost=0.005, eval={"every": 200})
+    result = Trainer(cfg).run()
+    assert killed and result.interactions == 800 and not result.interrupted
+    metrics = read_csv(run / "metrics.csv")
+    assert int(metrics[-1]["evaluator_restarts"]) >= 1
+    evals = read_csv(run / "eval.csv")
+    assert int(evals[-1]["interactions"]) == 800
+    assert "evaluator process died" in (run / "events.log").read_text()
+    assert json.loads((run / "status.json").read_text())["state"] == "finished"

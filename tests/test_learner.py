@@ -1,0 +1,78 @@
+"""The learner on its own: no process, no file; records built in memory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from aptrl.config import from_dict
+from aptrl.envs.spec import EnvSpec
+from aptrl.replay.buffer import transition_dtype
+from aptrl.training.config import TrainConfig
+from aptrl.training.learner import Learner
+from aptrl.training.worker import probe_env
+
+
+def make_learner(**over):
+    values = {"env": "target", "strategy": "apt", "interactions": 500, "agent": {"hidden": (16, 16), "batch_size": 8},
+              "schedule": {"learning_starts": 20, "max_utd": "2"}, **over}
+    cfg = from_dict(TrainConfig, values)
+    cfg.validate()
+    info = probe_env(EnvSpec(cfg.env, {}))
+    published = []
+    return Learner(cfg, info, publish=lambda flat, v: published.append(v)), published
+
+
+def records(n, start=0, worker=0):
+    rng = np.random.default_rng(start)
+    r = np.zeros(n, dtype=transition_dtype(2, 2, 0))
+    r["obs"] = rng.uniform(-1, 1, (n, 2))
+    r["next_obs"] = rng.uniform(-1, 1, (n, 2))
+    r["action"] = rng.uniform(-1, 1, (n, 2))
+    r["reward"] = -rng.uniform(0, 1, n)
+    r["worker_id"] = worker
+    r["wall_time"] = start + np.arange(n)
+    r["policy_version"] = -1
+    return r
+
+
+def test_ingest_update_publish_without_processes():
+    learner, published = make_learner()
+    assert learner.allowed_updates() == 0  # before learning_starts
+    learner.ingest(records(30))
+    assert learner.interactions == 30 and learner.allowed_updates() == 2 * (30 - 20)
+    learner.update(5)
+    assert learner.updates == 5 and published == [1, 2, 3, 4, 5]  # APT publishes every update
+    learner.ingest(records(10_000, start=30))  # never beyond the budget
+    assert learner.interactions == 500
+    assert len(learner.take_unflushed()) == 500 and len(learner.take_unflushed()) == 0
+
+
+def test_state_dict_resumes_exactly():
+    """Saved and restored mid-run, a learner makes the same next updates as one that went on."""
+    a, _ = make_learner()
+    a.ingest(records(100))
+    a.update(10)
+    state = a.state_dict()
+    stored = a.buffer.stored()
+    b, _ = make_learner()
+    b.load_state_dict(state, stored)
+    assert (b.interactions, b.updates) == (a.interactions, a.updates)
+    a.update(3)
+    b.update(3)
+    for pa, pb in zip(a.agent.actor.parameters(), b.agent.actor.parameters()):
+        assert torch.equal(pa, pb)
+    assert a.last_agent_metrics == b.last_agent_metrics
+
+
+def test_reward_stages_relabel_by_stage():
+    learner, _ = make_learner(env="aptrl/ToyPropulsor-v0", reward="thrust:0,efficiency_increment:50")
+    info = learner.info
+    r = np.zeros(80, dtype=transition_dtype(info.obs_dim, info.act_dim, len(info.physics_keys)))
+    r["physics"][:, 0] = 1.0  # thrust
+    r["physics"][:, 1] = 2.0  # power
+    learner.ingest(r)
+    assert learner.stage_name() == "efficiency_increment"
+    with pytest.raises(ValueError, match="physical quantities"):
+        make_learner(reward="thrust")  # the target env reports no thrust

@@ -1,0 +1,210 @@
+"""Exact resume after SIGKILL: a run killed at three different moments and resumed loses
+no flushed transition, duplicates none, repeats no log row, evaluation or random phase, and
+leaves no process behind; checkpoints are checked, versioned and refused when they do not fit."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from aptrl.training.checkpointer import Checkpointer, CheckpointError
+from aptrl.training.trainer import check_compatible
+
+RANDOM_STEPS = 200
+
+
+def _cmd(run: Path, verb: str = "train") -> list[str]:
+    if verb == "resume":
+        return [sys.executable, "-m", "aptrl.cli", "resume", str(run)]
+    return [sys.executable, "-m", "aptrl.cli", "train", "target", "--strategy", "apt", "--workers", "2",
+            "--interactions", "5000", "--step-cost", "0.01", "--agent.hidden", "32,32", "--progress", "false",
+            "--schedule.learning-starts", "50", "--schedule.random-steps", str(RANDOM_STEPS),
+            "--checkpoint-interval", "2", "--metrics-interval", "0.5", "--eval.every", "500",
+            "--eval.episodes", "1", "--out", str(run)]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+
+
+def _run_pids(run: Path) -> list[int]:
+    info = json.loads((run / "workers.json").read_text())
+    return [*info["workers"], info["evaluator"]]
+
+
+def _sigkill_and_check_no_orphans(proc: subprocess.Popen, run: Path) -> None:
+    pids = _run_pids(run)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    deadline = time.time() + 5.0  # item 2: nothing of the run alive within 5 s
+    while time.time() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.05)
+    assert not [p for p in pids if _alive(p)], "processes of the run outlived its SIGKILLed main process"
+
+
+def _wait_for(cond, timeout: float, proc: subprocess.Popen) -> None:
+    deadline = time.time() + timeout
+    while not cond():
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended early (exit code {proc.returncode}): {proc.stdout.read()}")
+        assert time.time() < deadline, "timed out waiting for the run"
+        time.sleep(0.02)
+
+
+def _keys(records: np.ndarray) -> set[tuple[int, float]]:
+    return set(zip(records["worker_id"].tolist(), records["wall_time"].tolist()))
+
+
+def _newest(run: Path):
+    return Checkpointer(run / "checkpoints", 10**6).load()
+
+
+def test_sigkill_at_three_moments_then_resume(tmp_path):
+    run = tmp_path / "run"
+    env = {**os.environ}
+    popen = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    counters: list[tuple[int, int]] = []
+    flushed: list[set] = []
+
+    # 1) killed before its first checkpoint (the workers have just started)
+    p = subprocess.Popen(_cmd(run), env=env, **popen)
+    _wait_for(lambda: (run / "workers.json").exists(), 120, p)
+    _sigkill_and_check_no_orphans(p, run)
+    assert _newest(run) is None
+
+    # 2) the same command again starts it cleanly; killed inside its second checkpoint, after
+    #    the buffer segment was written and before the state that lists it
+    marker = tmp_path / "killed-in-checkpoint"
+    p = subprocess.Popen(_cmd(run), env={**env, "APTRL_TEST_KILL": f"segment:2:{marker}"}, **popen)
+    out, _ = p.communicate(timeout=180)
+    assert p.returncode == -signal.SIGKILL, out
+    assert "stopped before its first checkpoint: starting it again" in out
+    assert marker.exists()
+    time.sleep(5.0)  # PDEATHSIG: the children went with it
+    assert not [q for q in _run_pids(run) if _alive(q)]
+    state, meta, records = _newest(run)
+    assert meta["interactions"] == len(records) > 0
+    assert len(list((run / "checkpoints" / "buffer").glob("seg-*.npy"))) == len(meta["segments"]) + 1
+    counters.append((meta["interactions"], meta["updates"]))
+    flushed.append(_keys(records))
+
+    # 3) resumed, then killed at an arbitrary moment a few checkpoints later
+    p = subprocess.Popen(_cmd(run, "resume"), env=env, **popen)
+
+    def progressed() -> bool:
+        got = _newest(run)
+        return got is not None and got[1]["interactions"] >= counters[-1][0] + 300
+
+    _wait_for(progressed, 180, p)
+    time.sleep(0.7)
+    _sigkill_and_check_no_orphans(p, run)
+    state, meta, records = _newest(run)
+    counters.append((meta["interactions"], meta["updates"]))
+    flushed.append(_keys(records))
+
+    # 4) resumed to the end
+    p = subprocess.Popen(_cmd(run, "resume"), env=env, **popen)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out
+    assert "resuming from state-" in out and "logs cut back to it" in out
+    assert json.loads((run / "status.json").read_text())["state"] == "finished"
+    state, meta, records = _newest(run)
+    counters.append((meta["interactions"], meta["updates"]))
+    assert meta["interactions"] == 5000 == len(records)
+
+    # every flushed transition is in the buffer exactly once
+    keys = _keys(records)
+    assert len(keys) == len(records), "duplicate worker/step keys in the buffer"
+    for before in flushed:
+        assert before <= keys
+    # counters only grow; the random-action phase was not repeated
+    assert counters == sorted(counters) and len(set(counters)) == len(counters)
+    assert int((records["policy_version"] == -1).sum()) <= RANDOM_STEPS + 2
+    # the logs were cut back at each resume: no repeated rows or evaluation indices
+    with open(run / "metrics.csv", newline="") as f:
+        metrics = list(csv.DictReader(f))
+    wall = [float(r["wall_time"]) for r in metrics]
+    inter = [int(r["interactions"]) for r in metrics]
+    assert wall == sorted(wall) and inter == sorted(inter)
+    with open(run / "eval.csv", newline="") as f:
+        evals = list(csv.DictReader(f))
+    index = [int(r["eval_index"]) for r in evals]
+    assert index == sorted(set(index)) and int(evals[-1]["interactions"]) == 5000
+    episodes = sorted(int(q.stem.split("_")[1]) for q in (run / "episodes").glob("eval_*.npz"))
+    assert episodes == index
+
+
+def _fake_state(n: int) -> dict:
+    return {"agent": {"w": torch.full((3,), float(n))}, "interactions": n}
+
+
+def _records(n: int, start: int) -> np.ndarray:
+    r = np.zeros(n, dtype=[("worker_id", np.int32), ("wall_time", np.float64)])
+    r["wall_time"] = start + np.arange(n)
+    return r
+
+
+def test_corrupt_newest_checkpoint_falls_back_to_the_previous(tmp_path):
+    ck = Checkpointer(tmp_path / "checkpoints", capacity=1000)
+    for i in range(3):
+        ck.save(_fake_state(i), {"interactions": 10 * (i + 1)}, _records(10, 10 * i))
+    assert [p.name for p in ck.states()] == ["state-000003", "state-000002"]  # the previous one is kept
+    newest = ck.states()[0] / "state.pt"
+    newest.write_bytes(newest.read_bytes()[:-20])  # truncated
+    fresh = Checkpointer(tmp_path / "checkpoints", capacity=1000)
+    state, meta, records = fresh.load()
+    assert meta["interactions"] == 20 and len(records) == 20 and float(state["agent"]["w"][0]) == 1.0
+    assert "state-000003/state.pt is truncated or corrupt" in fresh.errors[0]
+    seg = tmp_path / "checkpoints" / "buffer" / "seg-000001.npy"
+    seg.write_bytes(seg.read_bytes()[:-8] + b"\0" * 8)  # corrupt a segment the previous state needs
+    with pytest.raises(CheckpointError, match="seg-000001.npy is corrupt"):
+        Checkpointer(tmp_path / "checkpoints", capacity=1000).load()
+
+
+def test_segments_are_appended_and_pruned(tmp_path):
+    ck = Checkpointer(tmp_path / "checkpoints", capacity=25)
+    for i in range(6):
+        ck.save(_fake_state(i), {}, _records(10, 10 * i))
+    segs = sorted(p.name for p in (tmp_path / "checkpoints" / "buffer").glob("seg-*.npy"))
+    assert segs == [f"seg-{i:06d}.npy" for i in range(2, 6)]  # older than both kept states' buffers: gone
+    _, _, records = Checkpointer(tmp_path / "checkpoints", capacity=25).load()
+    assert records["wall_time"].tolist() == list(range(35, 60))
+
+
+def test_incompatible_checkpoint_is_refused_naming_the_field(tmp_path):
+    saved = {"env": "aptrl/Target-v0", "agent": {"hidden": [64, 64], "lr_actor": 3e-4}, "interactions": 10}
+    check_compatible(saved, {**saved, "interactions": 20}, tmp_path)  # a new budget is fine
+    with pytest.raises(ValueError, match=r"agent.hidden = \[64, 64\], this run has \[32, 32\]"):
+        check_compatible(saved, {**saved, "agent": {"hidden": [32, 32], "lr_actor": 3e-4}}, tmp_path)
+    ck = Checkpointer(tmp_path / "checkpoints", capacity=10)
+    ck.save(_fake_state(0), {}, _records(1, 0))
+    meta_path = ck.states()[0] / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["format"] = 1
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="has format 1; this version reads format 2"):
+        Checkpointer(tmp_path / "checkpoints", capacity=10).load()
+
+
+def test_no_unsafe_loads_in_the_package():
+    src = Path(__file__).parents[1] / "src" / "aptrl"
+    for path in src.rglob("*.py"):
+        text = path.read_text()
+        assert "weights_only=False" not in text, path
+        assert "pickle.load(" not in text and "allow_pickle=True" not in text, path  # no pickle read from a file
+    finray = (src / "envs" / "finray.py").read_text()
+    assert "import pickle" not in finray and "pickle.loads" not in finray  # the flow cache is .npz
