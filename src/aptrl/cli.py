@@ -84,8 +84,10 @@ def cmd_resume(argv: list[str]) -> int:
 
     p = argparse.ArgumentParser(
         prog="aptrl resume",
-        description="Continue a run from its checkpoint (agent, optimisers, replay buffer, counters) with the "
-        "config stored in RUN_DIR/config.json; logs are appended. Environments start new episodes.",
+        description="Continue a run from its newest good checkpoint (agent, optimisers, replay buffer, RNG states, "
+        "counters) with the config stored in RUN_DIR/config.json, after any stop (SIGKILL included): the logs are "
+        "cut back to the checkpoint, then appended to; environments start new episodes. A run stopped before its "
+        "first checkpoint starts again from the beginning.",
     )
     p.add_argument("run", help="run folder written by aptrl train")
     p.add_argument("--interactions", type=int, help="new total interaction budget (default: the run's own)")

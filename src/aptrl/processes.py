@@ -82,3 +82,75 @@ def start_child(ctx: object, target: str, heavy_args: tuple, light_args: tuple, 
     with single_threaded_children():
         proc.start()
     return proc
+
+
+def _start_time(pid: int) -> int | None:
+    """Kernel start time of ``pid`` (tells a process from a later one with the same pid)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _descendants(root: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out: set[int] = set()
+    todo = [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in out:
+                out.add(child)
+                todo.append(child)
+    return out
+
+
+def reap_after(parent_pid: int, interval: float = 0.5) -> None:
+    """Watch ``parent_pid``'s process tree; when the parent dies, SIGKILL every process seen
+    in it that is still alive. For third-party children that outlive their parent (Ray's
+    agents are re-parented to init when a SIGKILLed driver takes its raylet along)."""
+    import select
+    import signal
+    import sys
+
+    seen: dict[int, int] = {}
+    me = os.getpid()
+    while True:
+        ready, _, _ = select.select([sys.stdin], [], [], interval)
+        if ready:
+            got = os.read(sys.stdin.fileno(), 1)
+            if got == b"q":  # the parent shut down in order: nothing to kill
+                return
+            if not got:  # EOF: the parent is gone
+                break
+        for pid in _descendants(parent_pid) - {me}:
+            start = _start_time(pid)
+            if start is not None:
+                seen[pid] = start
+    for pid, start in seen.items():
+        if _start_time(pid) == start:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def start_reaper() -> object:
+    """Start :func:`reap_after` for this process (Linux; ``None`` elsewhere). It sees the
+    parent's death as the end of its stdin, and then outlives it by the time it takes to kill;
+    writing ``q`` to its stdin ends it without killing anything."""
+    import subprocess
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return None
+    code = f"from aptrl.processes import reap_after; reap_after({os.getpid()})"
+    return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, start_new_session=True)

@@ -7,9 +7,11 @@ its complete state (:meth:`Learner.state_dict`). It never starts a process, slee
 writes a file, so it is tested on its own with records built in memory; the runners
 (:mod:`aptrl.training.runner`) schedule it against the workers.
 
-Seam for a two-sided limiter: :meth:`Learner.collection_allowed` is where a limiter that
-also pauses the workers (when the learner falls behind the data) plugs in; the runners
-ask it before they let workers go on. With the one-sided UTD limiter it always says yes.
+A two-sided limiter (one that also pauses the workers when the learner falls behind the
+data) replaces :attr:`Learner.limiter` and gets a second question next to
+:meth:`Learner.allowed_updates` ("may the workers go on?"), which the runner's loop asks
+before it drains; the learner's counters (:attr:`Learner.interactions`,
+:attr:`Learner.updates`) are all it needs, and nothing else here changes.
 """
 
 from __future__ import annotations
@@ -122,10 +124,6 @@ class Learner:
 
     def budget_left(self) -> int:
         return max(0, self.cfg.interactions - self.interactions)
-
-    def collection_allowed(self) -> bool:
-        """May the workers go on collecting? (The one-sided UTD limiter never stops them.)"""
-        return True
 
     def ingest(self, records: np.ndarray) -> None:
         """Insert drained transitions (never beyond the interaction budget); record lags."""

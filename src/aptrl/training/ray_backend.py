@@ -30,7 +30,8 @@ and a finished ``take`` not yet collected); in ST/SPT their permits are re-issue
 budget is still collected in full.
 
 Where Ray runs: ``address=""`` starts a private local Ray instance for the run (shut
-down at the end); ``"auto"`` or ``"ray://host:10001"`` joins a running cluster, whose
+down at the end; token authentication, no dashboard, nothing of it outlives the run); ``"auto"`` or
+``"ray://host:10001"`` joins a running cluster (a warning when its authentication is off), whose
 nodes must have aptrl installed (the same version); start its nodes with
 ``RAY_worker_niceness=0`` where the simulations share cores with other work (Ray's default
 niceness 15 starves them). Workers use one thread each (the thread variables are set
@@ -39,12 +40,15 @@ through the actors' runtime environment).
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import re
 import socket
+import subprocess
 import threading
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -65,6 +69,15 @@ _CUMULATIVE = [STAT_EPISODES, STAT_FAULTS]  # worker counters that survive a rep
 
 def ray_available() -> bool:
     return ray is not None
+
+
+def token_auth_enabled() -> bool:
+    """Whether this Ray client uses token authentication (Ray < 2.52 has none)."""
+    try:
+        from ray._private.authentication.authentication_utils import is_token_auth_enabled
+    except ImportError:
+        return False
+    return bool(is_token_auth_enabled())
 
 
 def _reason(exc: BaseException) -> str:
@@ -238,6 +251,7 @@ class RayBackend(WorkerBackend):
         self._weights: tuple[Any, int] | None = None  # (object ref, version) last published
         self._sent_version = [-1] * self.n_workers  # lock-step: the version each actor was sent
         self._owns_ray = False
+        self._reaper: Any = None
         self._actor_class: Any = None
 
     # ------------------------------------------------------------------ life cycle
@@ -246,12 +260,32 @@ class RayBackend(WorkerBackend):
             return
         if self.address:
             ray.init(address=self.address, log_to_driver=True)
+            if not token_auth_enabled():
+                message = (
+                    f"joined the Ray cluster at {self.address!r} with authentication off: anyone who can reach "
+                    f"its ports can run code on every node. Start every node (and this run) with "
+                    f"RAY_AUTH_MODE=token"
+                )
+                logging.getLogger(__name__).warning(message)
+                warnings.warn(message, RuntimeWarning, stacklevel=2)
         else:  # a private instance for this run, sized for its workers
             # Ray runs workers at niceness 15 by default: on a machine whose cores are also
             # busy (the learner, other jobs) they starve - measured: importing torch took
             # 52 s instead of 2.7 s next to two busy processes on 2 cores.
             os.environ.setdefault("RAY_worker_niceness", "0")
-            ray.init(address="local", num_cpus=self.n_workers, include_dashboard=False, log_to_driver=True)
+            # Security: a Ray port accepts code to run. The private instance asks for a token
+            # (Ray >= 2.52; the default from 2.59 on for local instances) and has no dashboard.
+            # It is given 127.0.0.1 as its node address, but Ray 2.61 still listens on every
+            # interface (GCS, raylet, workers) or the machine's address (agents): measured
+            # with ss -ltnp; the token is what guards those ports.
+            os.environ.setdefault("RAY_AUTH_MODE", "token")
+            # Ray's agents outlive a SIGKILLed driver (re-parented to init): a small watcher
+            # process kills whatever of the instance is left when this process dies
+            from aptrl.processes import start_reaper
+
+            self._reaper = start_reaper()
+            ray.init(address="local", num_cpus=self.n_workers, include_dashboard=False, log_to_driver=True,
+                     _node_ip_address="127.0.0.1")
             self._owns_ray = True
 
     def _spawn(self, k: int, permits: int | None) -> None:
@@ -343,6 +377,13 @@ class RayBackend(WorkerBackend):
             self.actors = [None] * self.n_workers
             if self._owns_ray:
                 ray.shutdown()
+            if self._reaper is not None:  # an orderly shutdown: the watcher ends without killing
+                try:
+                    self._reaper.stdin.write(b"q")
+                    self._reaper.stdin.close()
+                    self._reaper.wait(30)
+                except (OSError, ValueError, subprocess.TimeoutExpired):
+                    self._reaper.kill()
 
     # ------------------------------------------------------------------ data path
     def drain(self) -> np.ndarray:

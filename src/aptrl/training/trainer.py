@@ -94,6 +94,7 @@ class Trainer:
         counts = meta["telemetry"]
         next_eval = self.telemetry.cut_to(counts["metrics_rows"], counts["eval_rows"])
         self.runner.restore(meta["runner"], next_eval)
+        self.telemetry.start_clock(float(meta["wall_time"]), self.learner.interactions, self.learner.updates)
         self.telemetry.log(
             f"resuming from {self.checkpointer.states()[0].name if not self.checkpointer.errors else 'an older state'}"
             f": {self.learner.interactions} interactions, {self.learner.updates} updates, "
