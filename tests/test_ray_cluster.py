@@ -117,7 +117,10 @@ def test_join_a_cluster_by_address_and_lose_a_node(tmp_path, monkeypatch):
 
     from aptrl.training.checkpointer import Checkpointer
 
-    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")  # the cluster's and the run's: warned about
+    # The cluster's and the run's authentication is off (warned about). Ray caches the mode
+    # in this process, so a later in-process ray.init would be refused: the run itself goes
+    # in a subprocess, and this module sorts after test_ray_backend, whose runs are in-process.
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
     monkeypatch.setenv("RAY_worker_niceness", "0")
     cluster = Cluster(initialize_head=True, enable_token_auth=False,
                       head_node_args={"num_cpus": 0, "include_dashboard": False})
