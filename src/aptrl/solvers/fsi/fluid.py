@@ -321,6 +321,7 @@ class FluidSolver:
         self.xu, self.xv = _ghosted_coordinates(grid.xf, self.bc.x)
         self.yv, self.yu = _ghosted_coordinates(grid.yf, self.bc.y)
         self._inv_dx, self._inv_dy = 1.0 / grid.dx, 1.0 / grid.dy
+        self.inv_dx, self.inv_dy = self._inv_dx, self._inv_dy  #: 1 / cell widths (for the coupling)
         self._inverse_spacings = tuple(1.0 / np.diff(c) for c in (self.xu, self.xv, self.yu, self.yv))
         #: 1 / the distance between the centres either side of each x / y face (ends unused)
         self.inv_cx = np.r_[0.0, 1.0 / np.diff(grid.xc), 0.0]

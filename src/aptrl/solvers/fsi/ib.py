@@ -91,7 +91,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from .fluid import FluidSolver, G
+from .fluid import FluidSolver, G, _divergence
 from .grid import Grid
 
 
@@ -253,6 +253,27 @@ class Markers:
         xs = slice(int(min(fu[:, 0].min() - 1, fv[:, 0].min())), int(max(fu[:, 0].max(), fv[:, 0].max())) + 3)
         ys = slice(int(min(fu[:, 1].min(), fv[:, 1].min() - 1)), int(max(fu[:, 1].max(), fv[:, 1].max())) + 3)
         return xs, ys
+
+    @functools.cached_property
+    def patch(self) -> tuple[tuple[slice, slice], tuple[slice, slice], np.ndarray]:
+        """Where a force on the points lands: the slices of the ghosted ``u`` and ``v``
+        arrays whose divergence is :attr:`box` (every node the stencils touch is inside),
+        and the stencils' first indices relative to them (for :meth:`spread_patch`)."""
+        xs, ys = self.box
+        u_slices = slice(xs.start, xs.stop + 1 + 2 * G), slice(ys.start, ys.stop + 2 * G)
+        v_slices = slice(xs.start, xs.stop + 2 * G), slice(ys.start, ys.stop + 1 + 2 * G)
+        return u_slices, v_slices, self.first - np.array([xs.start, ys.start])[None, None, :]
+
+    def spread_patch(self, force: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+        """``factor S F`` on the :attr:`patch` only (the field is zero outside it): the
+        coupling's corrections cost the box, not the grid."""
+        (ux, uy), (vx, vy), first = self.patch
+        u = np.zeros((ux.stop - ux.start, uy.stop - uy.start))
+        v = np.zeros((vx.stop - vx.start, vy.stop - vy.start))
+        dx, dy = self.grid.core_spacing
+        scale = self.weights * (factor / (dx * dy))
+        _scatter(np.ascontiguousarray(force, dtype=float), scale, first, self.kernel, u, v)
+        return u, v
 
     def interpolate_projected(self, u: np.ndarray, v: np.ndarray, phi_box: np.ndarray,
                               inv_cx: np.ndarray, inv_cy: np.ndarray) -> np.ndarray:
@@ -464,8 +485,9 @@ class StrongCoupling:
         if initial_force is not None:
             force = initial_force.ravel().astype(float)
             markers.spread_into(initial_force, scale, u, v)
-        phi_hat = poisson.solve_spectral(fluid.divergence(u, v))
+        phi_hat = poisson.solve_spectral(fluid.divergence(u, v), sparse=False)
         xs, ys = markers.box
+        u_patch, v_patch, _ = markers.patch
 
         def at_points() -> np.ndarray:  # J P (u* + dt/rho S F)
             return markers.interpolate_projected(u, v, poisson.synthesise_box(phi_hat, xs, ys),
@@ -473,17 +495,21 @@ class StrongCoupling:
 
         C = np.zeros((n2, n2)) if mobility is None else mobility
         alpha = self.alpha_per_dt * dt
-        lu = scipy.linalg.lu_factor(self.fluid_matrix(markers, dt) + C + alpha * np.eye(n2))
+        M = self.fluid_matrix(markers, dt) + C
+        M.flat[::n2 + 1] += alpha
+        lu = scipy.linalg.lu_factor(M, overwrite_a=True, check_finite=False)
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
-            increment = scipy.linalg.lu_solve(lu, slip)
+            increment = scipy.linalg.lu_solve(lu, slip, check_finite=False)
             force += increment
-            du, dv = markers.spread(increment.reshape(-1, 2), scale)
-            # the increment is a source on the box only
-            phi_hat += poisson.solve_spectral(fluid.divergence_box(du, dv, xs, ys), (xs, ys))
-            u += du
-            v += dv
+            # the increment is a source on the box only: spread, differenced and added there
+            du, dv = markers.spread_patch(increment.reshape(-1, 2), scale)
+            div = np.empty((xs.stop - xs.start, ys.stop - ys.start))
+            _divergence(du, dv, fluid.inv_dx[xs], fluid.inv_dy[ys], div)
+            phi_hat += poisson.solve_spectral(div, (xs, ys))
+            u[u_patch] += du
+            v[v_patch] += dv
             body = target - C @ force
             slip = body - alpha * force - at_points()
             residual = float(np.max(np.abs(slip)))

@@ -317,9 +317,11 @@ class PoissonSolver:
     # last of several right-hand sides is known (the immersed-boundary coupling): the
     # solution is linear, so coefficients of several solves add, and one synthesis gives
     # the field of their sum.
-    def solve_spectral(self, rhs: np.ndarray, box: tuple[slice, slice] | None = None) -> np.ndarray:
+    def solve_spectral(self, rhs: np.ndarray, box: tuple[slice, slice] | None = None,
+                       sparse: bool = True) -> np.ndarray:
         """The solution's coefficients in the eigenbasis of the diagonalised direction(s),
-        ``(..., nx, ny)``; lines of ``rhs`` that are all zero cost nothing.
+        ``(..., nx, ny)``; lines of ``rhs`` that are all zero cost nothing (``sparse=False``
+        skips looking for them: a right-hand side known to fill the grid).
 
         With ``box = (xs, ys)``, ``rhs`` is the block ``[xs, ys]`` of a right-hand side that
         is zero elsewhere (a 2-D field; a source known to be local costs its box only).
@@ -338,7 +340,8 @@ class PoissonSolver:
                 hat[:, ys] = F[:, xs] @ rhs
             return self._lines.solve(hat, -2 if self.line_axis == 0 else -1)
         if self.line_axis is not None:
-            hat = self._spectral.forward_sparse(rhs, self._spectral_axis)
+            forward = self._spectral.forward_sparse if sparse else self._spectral.forward
+            hat = forward(rhs, self._spectral_axis)
             return self._lines.solve(hat, -2 if self.line_axis == 0 else -1)
         hat = self._y.forward(self._x.forward(rhs, -2), -1)
         hat *= self._inverse_eigenvalues
