@@ -216,21 +216,20 @@ def _divergence(u, v, inv_dx, inv_dy, out):
                          + (v[i + G, j + G + 1] - v[i + G, j + G]) * inv_dy[j])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _courant_rate(u, v, inv_dx, inv_dy):
-    """``max over cells of max|u faces|/dx + max|v faces|/dy`` (1/s) of ghosted ``u``, ``v``;
-    NaN if any velocity is NaN (so the blow-up check sees it)."""
+    """``max over cells of max|u faces|/dx + max|v faces|/dy`` (1/s) of ghosted ``u``, ``v``.
+
+    fastmath lets the reduction run in SIMD lanes but assumes finite values, so
+    :meth:`FluidSolver.cfl` checks for NaN separately.
+    """
     nx, ny = inv_dx.size, inv_dy.size
     rate = 0.0
     for i in range(nx):
         for j in range(ny):
             a = max(abs(u[i + G, j + G]), abs(u[i + G + 1, j + G])) * inv_dx[i]
             b = max(abs(v[i + G, j + G]), abs(v[i + G, j + G + 1])) * inv_dy[j]
-            r = a + b
-            if r != r:
-                return np.nan
-            if r > rate:
-                rate = r
+            rate = max(rate, a + b)
     return rate
 
 
@@ -531,7 +530,10 @@ class FluidSolver:
     # -- diagnostics --------------------------------------------------------------------------
     def cfl(self, dt: float | None = None) -> float:
         """Advective Courant number ``dt max(|u|/dx + |v|/dy)`` over the cells (default: nominal dt)."""
-        return (self.dt if dt is None else dt) * _courant_rate(self.state.u, self.state.v, self._inv_dx, self._inv_dy)
+        s = self.state
+        if not np.isfinite(np.add.reduce(s.u, axis=None) + np.add.reduce(s.v, axis=None)):
+            return float("nan")  # a NaN or an overflow anywhere: the blow-up check sees it
+        return (self.dt if dt is None else dt) * _courant_rate(s.u, s.v, self._inv_dx, self._inv_dy)
 
     def vorticity(self) -> np.ndarray:
         """``dv/dx - du/dy`` at the cell corners, ``(nx + 1, ny + 1)`` (ghosts filled first)."""

@@ -85,6 +85,7 @@ it allows is ``alpha |F|``: ~1e-7 m/s for the ray's loads in a developed flow,
 from __future__ import annotations
 
 import functools
+import weakref
 from dataclasses import dataclass
 
 import numba
@@ -132,14 +133,33 @@ def _stencils(a, b, first, kernel):
                     kernel[k, c, axis, node] = roma_kernel(start + node - position)
 
 
-def _cells_from_first_face(x: np.ndarray, faces: np.ndarray, h: float) -> np.ndarray:
+def _kernel_fits_axis(faces: np.ndarray, h: float) -> np.ndarray:
+    """``fits[c]``: the 7 cells from ``c - 3`` to ``c + 3`` exist and have width ``h``."""
+    uniform = np.abs(np.diff(faces) - h) <= 1e-9 * h
+    fits = np.zeros(uniform.size, dtype=bool)
+    for c in range(3, uniform.size - 3):
+        fits[c] = bool(uniform[c - 3:c + 4].all())
+    return fits
+
+
+_FITS: weakref.WeakKeyDictionary[Grid, tuple[np.ndarray, np.ndarray]] = weakref.WeakKeyDictionary()
+
+
+def _kernel_fits(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_kernel_fits_axis` in x and y, computed once per grid (the markers are built
+    every step)."""
+    if grid not in _FITS:
+        hx, hy = grid.core_spacing
+        _FITS[grid] = _kernel_fits_axis(grid.xf, hx), _kernel_fits_axis(grid.yf, hy)
+    return _FITS[grid]
+
+
+def _cells_from_first_face(x: np.ndarray, faces: np.ndarray, h: float, fits: np.ndarray) -> np.ndarray:
     """Position of ``x`` in cells from the first face, where the kernel sees uniform
-    cells of size ``h``: within 3 cells of every point the spacing must be ``h``."""
+    cells of size ``h``: within 3 cells of every point the spacing must be ``h``
+    (``fits``, from :func:`_kernel_fits`)."""
     cell = np.searchsorted(faces, x, side="right") - 1
-    window = cell[:, None] + np.arange(-3, 4)[None, :]
-    widths = np.diff(faces)
-    if (window.min() < 0 or window.max() >= widths.size
-            or np.max(np.abs(widths[window] - h)) > 1e-9 * h):
+    if cell.min() < 0 or cell.max() >= fits.size or not fits[cell].all():
         raise ValueError("immersed points must lie at least 3 uniform cells inside the "
                          "domain (the uniform core of a stretched grid)")
     return cell + (x - faces[cell]) / h
@@ -228,8 +248,9 @@ class Markers:
         n = points.shape[0]
         if not np.all(np.isfinite(points)):
             raise ValueError("immersed points must be finite")
-        a = _cells_from_first_face(points[:, 0], grid.xf, grid.core_spacing[0])
-        b = _cells_from_first_face(points[:, 1], grid.yf, grid.core_spacing[1])
+        fits_x, fits_y = _kernel_fits(grid)
+        a = _cells_from_first_face(points[:, 0], grid.xf, grid.core_spacing[0], fits_x)
+        b = _cells_from_first_face(points[:, 1], grid.yf, grid.core_spacing[1], fits_y)
         first = np.empty((n, 2, 2), dtype=np.int64)
         kernel = np.empty((n, 2, 2, 3))
         _stencils(a, b, first, kernel)
@@ -249,9 +270,9 @@ class Markers:
     def box(self) -> tuple[slice, slice]:
         """The cells whose potential ``J G phi`` reads: the stencils plus one cell across
         the faces whose gradient they take."""
-        fu, fv = self.first[:, 0], self.first[:, 1]
-        xs = slice(int(min(fu[:, 0].min() - 1, fv[:, 0].min())), int(max(fu[:, 0].max(), fv[:, 0].max())) + 3)
-        ys = slice(int(min(fu[:, 1].min(), fv[:, 1].min() - 1)), int(max(fu[:, 1].max(), fv[:, 1].max())) + 3)
+        (lo_u, lo_v), (hi_u, hi_v) = self.first.min(axis=0).tolist(), self.first.max(axis=0).tolist()
+        xs = slice(min(lo_u[0] - 1, lo_v[0]), max(hi_u[0], hi_v[0]) + 3)
+        ys = slice(min(lo_u[1], lo_v[1] - 1), max(hi_u[1], hi_v[1]) + 3)
         return xs, ys
 
     @functools.cached_property
@@ -324,25 +345,28 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
     """
     n = first.shape[0]
     A = np.empty((2 * n, 2 * n))
-    px = np.empty(5)
-    py = np.empty(5)
     for k in range(n):
         for c in range(2):
+            kx0, kx1, kx2 = kernel[k, c, 0, 0], kernel[k, c, 0, 1], kernel[k, c, 0, 2]
+            ky0, ky1, ky2 = kernel[k, c, 1, 0], kernel[k, c, 1, 1], kernel[k, c, 1, 2]
             for l in range(n):
                 for d in range(2):
-                    px[:] = 0.0
-                    py[:] = 0.0
-                    for a in range(3):
-                        for a2 in range(3):
-                            px[a - a2 + 2] += kernel[k, c, 0, a] * kernel[l, d, 0, a2]
-                            py[a - a2 + 2] += kernel[k, c, 1, a] * kernel[l, d, 1, a2]
+                    # correlations p[a - a2 + 2] = sum k[a] l[a2], summed in the order of
+                    # the loops over a, a2 (kept in registers)
+                    lx0, lx1, lx2 = kernel[l, d, 0, 0], kernel[l, d, 0, 1], kernel[l, d, 0, 2]
+                    ly0, ly1, ly2 = kernel[l, d, 1, 0], kernel[l, d, 1, 1], kernel[l, d, 1, 2]
+                    px = (kx0 * lx2, kx0 * lx1 + kx1 * lx2, kx0 * lx0 + kx1 * lx1 + kx2 * lx2,
+                          kx1 * lx0 + kx2 * lx1, kx2 * lx0)
+                    py = (ky0 * ly2, ky0 * ly1 + ky1 * ly2, ky0 * ly0 + ky1 * ly1 + ky2 * ly2,
+                          ky1 * ly0 + ky2 * ly1, ky2 * ly0)
                     si = first[k, c, 0] - first[l, d, 0] + centre[0] - 2
                     sj = first[k, c, 1] - first[l, d, 1] + centre[1] - 2
+                    R = responses[c, d]
                     total = 0.0
                     for p in range(5):
                         row = 0.0
                         for q in range(5):
-                            row += py[q] * responses[c, d, si + p, sj + q]
+                            row += py[q] * R[si + p, sj + q]
                         total += px[p] * row
                     A[2 * k + c, 2 * l + d] = scale * weights[l] * total
     return A
@@ -519,5 +543,6 @@ class StrongCoupling:
                 return CouplingResult(u, v, phi, force.reshape(-1, 2), body.reshape(-1, 2),
                                       residual, iteration)
             if not np.isfinite(residual):
-                break
+                raise ValueError(f"the coupled force is not finite after {iteration + 1} corrections"
+                                 " (non-finite flow, body velocity or mobility)")
         raise CouplingNotConverged(residual, self.max_iterations)
