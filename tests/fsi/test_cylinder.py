@@ -96,3 +96,55 @@ def test_re_100_mean_drag_and_strouhal_number():
     assert run.max_iterations <= 2
     assert 1.33 <= mean_drag <= 1.45
     assert 0.164 <= st <= 0.175
+
+
+# -- the stability envelope, through the solver's API (the flow of issue 12) ----------------------
+# The cylinder at Re 40, impulsively started, on D/24 cells with dt = h/6 (``cfl=0.25``): viscous
+# number nu dt/h^2 = 0.10, where explicit AB2 is stable only up to an advective CFL of 0.15, below
+# the free stream's 0.167 (and the 0.4 at the cylinder). Before the envelope was checked it blew up
+# after ~20 steps and failed mid-run as "CouplingNotConverged: slip residual 422 m/s".
+def test_cylinder_re_40_d24_impulsive_start_is_refused_up_front_with_the_reason():
+    with pytest.raises(ValueError, match=r"advective CFL 0\.1667 .* exceeds 0\.15, .* viscous number 0\.1 ") as info:
+        run_cylinder(40.0, 24, duration=0.5, cfl=0.25)
+    assert "lower dt to below" in str(info.value)
+
+
+def test_cylinder_re_40_d32_is_refused_for_its_viscous_number():
+    with pytest.raises(ValueError, match=r"viscous number .* = 0\.1333 .* limit 0\.125"):
+        run_cylinder(40.0, 32, duration=0.5, cfl=0.25)
+
+
+def test_cylinder_re_40_d24_inside_the_envelope_completes_the_impulsive_start():
+    """dt = h/10 (``cfl=0.15``): viscous number 0.06, stable up to CFL 0.39, and the flow
+    round the cylinder reaches ~0.25: the first 0.6 D/U from the impulsive start (where the
+    unchecked setup blew up) run through (a smaller domain than the validation's, for time)."""
+    run = run_cylinder(40.0, 24, duration=0.6, cfl=0.15, x_range=(-6.0, 12.0), y_range=(-8.0, 8.0),
+                       ratio=1.1)
+    assert np.all(np.isfinite(run.drag)) and np.all(np.isfinite(run.lift))
+    assert 1.0 < run.drag[-1] < 6.0  # decaying from the impulsive start towards the steady ~1.6
+    assert run.max_iterations <= 3
+
+
+def test_a_coupling_on_an_unstable_flow_names_the_instability():
+    """With the check bypassed, the same Re 40, D/24, dt = h/6 flow blows up; the coupling's
+    failure then names the cause and gives the residual against the free stream (units of
+    the run, here D = U = 1), not in m/s."""
+    from aptrl.solvers.fsi.ib import CouplingNotConverged
+
+    h = 1.0 / 24
+    grid = Grid.stretched(h, (-6.0, 12.0), (-8.0, 8.0), (-1.5, 6.0), (-2.0, 2.0), 1.1)
+    fluid = FluidSolver(grid, 1.0 / 40, 0.25 * h / 1.5, FlowBoundaries(velocity=(1.0, 0.0)), rho=1.0,
+                        check=False)
+    n = int(np.ceil(np.pi / h))
+    angle = 2 * np.pi * np.arange(n) / n
+    points = 0.5 * np.c_[np.cos(angle), np.sin(angle)]
+    markers = Markers.build(grid, points, np.full(n, np.pi / n))
+    coupling = StrongCoupling(fluid, tolerance=1e-6, exact=True)
+    with pytest.raises(CouplingNotConverged) as info:
+        for _ in range(200):
+            result = coupling.solve(*fluid.predict(), markers, np.zeros_like(points))
+            fluid.finish_step(result.u, result.v, result.phi)
+    message = str(info.value)
+    assert "m/s" not in message and "x the reference speed 1 " in message
+    assert "the flow is unstable" in message and "viscous number nu dt/h^2 = 0.1 " in message
+    assert info.value.reference_speed == 1.0

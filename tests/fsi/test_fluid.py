@@ -107,3 +107,48 @@ def test_free_stream_preserved_exactly(grid_name):
         fluid.step()
     assert np.all(fluid.u == 0.1) and np.all(fluid.v == 0.0)
     assert np.all(fluid.pressure == 0.0)
+
+
+# -- stability envelope ----------------------------------------------------------------------------
+def _ab2_growth(cfl: float, d: float) -> float:
+    """Largest amplification factor of AB2 with the third-order upwind-biased fluxes and the
+    5-point Laplacian on square cells (von Neumann), over wave numbers and flow directions."""
+    theta = np.linspace(0, np.pi, 61)
+    tx, ty = np.meshgrid(theta, theta, indexing="ij")
+    face = lambda t: (5 + 2 * np.exp(1j * t) - np.exp(-1j * t)) / 6  # noqa: E731
+    worst = 0.0
+    for angle in np.linspace(0, np.pi / 4, 6):
+        w = np.cos(angle) / (np.cos(angle) + np.sin(angle))
+        z = (-cfl * w * face(tx) * (1 - np.exp(-1j * tx)) - cfl * (1 - w) * face(ty) * (1 - np.exp(-1j * ty))
+             - 2 * d * (2 - np.cos(tx) - np.cos(ty)))
+        b, c = -(1 + 1.5 * z), 0.5 * z
+        root = np.sqrt(b * b - 4 * c)
+        worst = max(worst, float(np.max(np.maximum(np.abs(-b + root), np.abs(-b - root)) / 2)))
+    return worst
+
+
+@pytest.mark.parametrize("d", [0.0, 0.05, 0.1])
+def test_stable_cfl_table_is_the_von_neumann_bound(d):
+    from aptrl.solvers.fsi.fluid import stable_cfl
+
+    limit = stable_cfl(d)
+    assert _ab2_growth(0.97 * limit, d) <= 1 + 1e-9 < _ab2_growth(1.03 * limit + 1e-3, d)
+
+
+def test_a_step_outside_the_envelope_is_refused_with_the_limit_and_value():
+    from aptrl.solvers.fsi.fluid import stable_cfl
+
+    grid = Grid.uniform(32, 32, (0.0, 1.0), (0.0, 1.0))
+    h = 1.0 / 32
+    with pytest.raises(ValueError, match=r"viscous number .* = 0\.13 .* limit 0\.125"):
+        FluidSolver(grid, 1.0, 0.13 * h**2, CHANNEL)
+    # nu dt / h^2 = 0.1 allows CFL 0.15; a free stream of 0.1 at dt = 2 h has CFL 0.2
+    nu = 0.1 * h**2 / (2 * h)
+    with pytest.raises(ValueError, match=r"advective CFL 0\.2 of the initial flow exceeds 0\.15"):
+        FluidSolver(grid, nu, 2 * h, CHANNEL)
+    fluid = FluidSolver(grid, nu, 2 * h, CHANNEL, check=False)
+    dt = fluid.largest_stable_dt()
+    assert fluid.cfl(dt) == pytest.approx(stable_cfl(fluid.viscous_number(dt)), rel=1e-6)
+    FluidSolver(grid, nu * dt / (2 * h), dt, CHANNEL)  # inside: accepted
+    with pytest.raises(ValueError, match="dt must be finite and > 0"):
+        FluidSolver(grid, nu, 0.0, CHANNEL)

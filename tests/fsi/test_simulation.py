@@ -194,3 +194,23 @@ def test_domain_size_sensitivity_of_mean_thrust():
     thrust_big, power_big, _ = _cycle_means(big, 1, sinusoid)[0]
     assert thrust == pytest.approx(thrust_big, rel=0.02)
     assert power == pytest.approx(power_big, rel=0.02)
+
+
+def test_a_viscous_step_is_split_and_a_hopeless_one_refused_up_front():
+    """The envelope of FinRaySimulation (solver revision 3): a viscous number nu dt/h^2 at dt
+    beyond the explicit step's limit is handled by sub-steps when they can bring it inside
+    (here 0.18 at dt: two sub-steps of 0.09), and refused before the run, naming the limit,
+    when even max_substeps cannot (1.8 at dt, 0.225 per sub-step)."""
+    syrup = dataclasses.replace(COARSE, viscosity=1e-3)  # nu dt / h^2 = 0.18 at 24 cells per L
+    sim = FinRaySimulation(syrup)
+    assert sim.fluid.viscous_number(syrup.dt) == pytest.approx(0.18)
+    results = [sim.step(0.0) for _ in range(20)]
+    assert {r.substeps for r in results} == {2}
+    assert np.all(np.isfinite([r.thrust for r in results]))
+    with pytest.raises(ValueError, match=r"viscous number nu dt/h\^2 = 0\.225 \(limit 0\.125\)"):
+        FinRaySimulation(dataclasses.replace(COARSE, viscosity=1e-2))
+
+
+def test_the_fin_ray_in_water_is_deep_inside_the_envelope():
+    sim = FinRaySimulation(COARSE)
+    assert sim.fluid.viscous_number() < 1e-3 and sim.fluid.cfl() < 0.1 * sim.fluid.stable_cfl()

@@ -17,10 +17,12 @@ class SimulationDiverged(RuntimeError):
             immersed-boundary kernel fits inside the domain).
         value: the offending value (``nan`` when not a number).
         bound: the bound it violated (``nan`` when not applicable).
+        detail: the likely cause, when the solver could diagnose one ('' otherwise).
     """
 
     def __init__(self, step: int, quantity: str, value: float = float("nan"),
-                 bound: float = float("nan")) -> None:
+                 bound: float = float("nan"), detail: str = "") -> None:
         super().__init__(f"simulation diverged at step {step}: {quantity} = {value:.4g}"
-                         f" (bound {bound:.4g})")
+                         f" (bound {bound:.4g})" + (f"; likely cause: {detail}" if detail else ""))
         self.step, self.quantity, self.value, self.bound = step, quantity, value, bound
+        self.detail = detail

@@ -47,8 +47,23 @@ Boundaries (:class:`FlowBoundaries`), through two ghost layers:
   reflection, a documented improvement.
 * ``"periodic"`` on both sides of a direction (analytic tests).
 
+Stability envelope (:func:`stable_cfl`, :meth:`FluidSolver.check_envelope`). Both
+advection and diffusion are explicit, so a step is stable only inside a region of
+the advective Courant number ``CFL = dt max(|u|/dx + |v|/dy)`` and the viscous number
+``d = nu dt (1/dx^2 + 1/dy^2) / 2`` (``nu dt / h^2`` on square cells). The von Neumann
+analysis of AB2 with the third-order upwind-biased fluxes and the 5-point Laplacian
+(the linearisation of this scheme; the limiter only adds dissipation) gives the
+largest stable CFL at each ``d``: 0.58 without viscosity, then falling linearly to 0
+at ``d = 1/8``, the limit of AB2's real stability interval ``[-1, 0]`` against the
+Laplacian's largest eigenvalue ``8 d / dt`` (``CFL <= 6 (1/8 - d)`` for ``d >= 0.05``).
+Measured: the cylinder at Re 40 with D/24 cells and dt = h / 6 (``d = 0.10``, allowed
+CFL 0.15, CFL 0.17 in the free stream and 0.4 at the cylinder) blows up after ~20
+steps. A solver whose initial flow lies outside the region is refused at
+construction; the fin ray in water is far inside it (``d = 3.5e-4``).
+
 Units: SI; velocities m/s, ``nu`` m^2/s; ``rho`` only scales the pressure and
-the immersed-boundary force.
+the immersed-boundary force. Nothing assumes SI, so a nondimensional run (U = D = 1,
+``nu = 1/Re``) works in its own units.
 """
 
 from __future__ import annotations
@@ -98,6 +113,25 @@ class FlowBoundaries:
         kinds = self.x if axis == 0 else self.y
         return tuple({"velocity": "neumann", "outlet": "dirichlet",
                       "periodic": "periodic"}[k] for k in kinds)
+
+
+# -- stability envelope ---------------------------------------------------------------------------
+#: Largest stable advective CFL of AB2 with this scheme's linearisation, at the viscous numbers
+#: ``_VISCOUS_NUMBERS`` (von Neumann: the largest root of ``z^2 - (1 + 3/2 s) z + s/2 = 0``, ``s``
+#: the semi-discrete symbol times dt, over all wave numbers and flow directions, bisected to
+#: 1e-4; recomputed by ``tests/fsi/test_fluid.py``).
+_VISCOUS_NUMBERS = np.array([0.0, 0.0125, 0.025, 0.0375, 0.05, 0.0625, 0.075, 0.0875, 0.1, 0.1125, 0.125])
+_STABLE_CFL = np.array([0.5802, 0.5837, 0.5624, 0.5200, 0.4500, 0.3750, 0.3000, 0.2250, 0.1500, 0.0750, 0.0])
+#: AB2's real stability interval ``[-1, 0]`` against the Laplacian's ``-8 d / dt``
+MAX_VISCOUS_NUMBER = 0.125
+
+
+def stable_cfl(viscous_number: float) -> float:
+    """Largest advective CFL at which the explicit step is stable for the viscous number
+    ``d = nu dt (1/dx^2 + 1/dy^2) / 2`` (module doc); 0 at and beyond ``d = 1/8``."""
+    if not viscous_number >= 0:
+        raise ValueError(f"viscous number must be >= 0, got {viscous_number}")
+    return float(np.interp(viscous_number, _VISCOUS_NUMBERS, _STABLE_CFL, right=0.0))
 
 
 # -- kernels ------------------------------------------------------------------------------------
@@ -307,10 +341,20 @@ class FluidSolver:
             another for a step (sub-stepping), with variable-step AB2 coefficients.
         boundaries: the boundary conditions.
         rho: fluid density (kg/m^3), for pressure and forces.
+        check: refuse a ``dt`` whose initial flow lies outside the stability envelope
+            (:meth:`check_envelope`); a caller that splits its steps checks itself.
+
+    Raises:
+        ValueError: non-positive ``nu``, ``dt`` or ``rho``, or (``check``) a ``dt`` outside
+            the envelope, with the limit and the value in the message.
     """
 
     def __init__(self, grid: Grid, nu: float, dt: float,
-                 boundaries: FlowBoundaries | None = None, rho: float = 1000.0) -> None:
+                 boundaries: FlowBoundaries | None = None, rho: float = 1000.0,
+                 check: bool = True) -> None:
+        for name, value in (("nu", nu), ("dt", dt), ("rho", rho)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {value}")
         self.grid = grid
         self.nu, self.dt, self.rho = float(nu), float(dt), float(rho)
         self.bc = boundaries or FlowBoundaries()
@@ -330,6 +374,8 @@ class FluidSolver:
         self._iu = (0, nx) if px else (1, nx)
         self._jv = (0, ny) if py else (1, ny)
         self.state = self.initial_state()
+        if check:
+            self.check_envelope()
 
     # -- state --------------------------------------------------------------------------------
     def initial_state(self, u: np.ndarray | None = None, v: np.ndarray | None = None) -> FlowState:
@@ -526,6 +572,50 @@ class FluidSolver:
     def step(self) -> None:
         """One time step without immersed bodies: predict, project."""
         self.finish_step(*self.project(*self.predict()))
+
+    # -- stability envelope -------------------------------------------------------------------
+    def viscous_number(self, dt: float | None = None) -> float:
+        """``d = nu dt (1/dx^2 + 1/dy^2) / 2`` on the finest cells (default: nominal dt)."""
+        hx, hy = self.grid.core_spacing
+        return self.nu * (self.dt if dt is None else dt) * 0.5 * (1.0 / hx**2 + 1.0 / hy**2)
+
+    def stable_cfl(self, dt: float | None = None) -> float:
+        """Largest advective CFL at which a step of ``dt`` is stable (:func:`stable_cfl`)."""
+        return stable_cfl(self.viscous_number(dt))
+
+    def largest_stable_dt(self) -> float:
+        """The largest dt at which the current flow's CFL stays within :meth:`stable_cfl`
+        (both grow with dt; bisection). Flow round a body is faster than the free stream, so
+        a run needs a margin below it."""
+        rate = self.cfl(1.0)
+        lo, hi = 0.0, MAX_VISCOUS_NUMBER / self.viscous_number(1.0)
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if rate * mid <= stable_cfl(self.viscous_number(mid)) else (lo, mid)
+        return lo
+
+    def check_envelope(self, dt: float | None = None) -> None:
+        """Refuse a step ``dt`` (default: nominal) that is unstable for the current flow.
+
+        Raises ValueError naming the limit that is violated and its value: the viscous
+        number beyond 1/8 (no dt-independent remedy but a smaller dt), or the flow's CFL
+        beyond the largest stable one at that viscous number.
+        """
+        dt = self.dt if dt is None else float(dt)
+        d, cfl = self.viscous_number(dt), self.cfl(dt)
+        hx, hy = self.grid.core_spacing
+        where = f"(nu = {self.nu:.4g}, dt = {dt:.4g}, finest cells {hx:.4g} x {hy:.4g}, in this run's units)"
+        if d >= MAX_VISCOUS_NUMBER:
+            raise ValueError(
+                f"viscous number nu dt (1/dx^2 + 1/dy^2)/2 = {d:.4g} {where} is at or beyond the "
+                f"limit {MAX_VISCOUS_NUMBER} of explicit AB2 diffusion: lower dt below "
+                f"{dt * MAX_VISCOUS_NUMBER / d:.4g} (and further for advection, see stable_cfl)")
+        limit = stable_cfl(d)
+        if not cfl <= limit:
+            raise ValueError(
+                f"advective CFL {cfl:.4g} of the initial flow exceeds {limit:.4g}, the largest "
+                f"stable CFL of explicit AB2 at viscous number {d:.4g} {where}: lower dt to below "
+                f"{self.largest_stable_dt():.4g}, with a margin for the faster flow round a body")
 
     # -- diagnostics --------------------------------------------------------------------------
     def cfl(self, dt: float | None = None) -> float:

@@ -92,16 +92,29 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from .fluid import FluidSolver, G, _divergence
+from .fluid import FluidSolver, G, _courant_rate, _divergence
 from .grid import Grid
 
 
 class CouplingNotConverged(RuntimeError):
-    """The strongly coupled force did not reach the slip tolerance."""
+    """The strongly coupled force did not reach the slip tolerance.
 
-    def __init__(self, residual: float, iterations: int) -> None:
-        super().__init__(f"slip residual {residual:.3g} m/s after {iterations} corrections")
+    Attributes:
+        residual: the last constraint residual (velocity, in the run's units).
+        iterations: corrections made.
+        reference_speed: the speed the residual is compared with in the message (the
+            boundary velocity, else the fastest predicted flow).
+        cause: the likely cause, as diagnosed by :meth:`StrongCoupling.solve`.
+    """
+
+    def __init__(self, residual: float, iterations: int, reference_speed: float = float("nan"),
+                 cause: str = "") -> None:
+        relative = (f" = {residual / reference_speed:.3g} x the reference speed {reference_speed:.3g}"
+                    if reference_speed > 0 else "")
+        super().__init__(f"slip residual {residual:.3g}{relative} (velocity in this run's units) after "
+                         f"{iterations} corrections" + (f"; likely cause: {cause}" if cause else ""))
         self.residual, self.iterations = residual, iterations
+        self.reference_speed, self.cause = reference_speed, cause
 
 
 @numba.vectorize(["float64(float64)"], cache=True)
@@ -462,6 +475,8 @@ class StrongCoupling:
         self._reference_points: np.ndarray | None = None
         self._fluid_matrix: np.ndarray | None = None
         self.assemblies = 0  # how often A was (re)built, for cost accounting
+        self._lu: tuple | None = None
+        self._lu_key: tuple | None = None
 
     @property
     def alpha(self) -> float:
@@ -519,9 +534,16 @@ class StrongCoupling:
 
         C = np.zeros((n2, n2)) if mobility is None else mobility
         alpha = self.alpha_per_dt * dt
-        M = self.fluid_matrix(markers, dt) + C
-        M.flat[::n2 + 1] += alpha
-        lu = scipy.linalg.lu_factor(M, overwrite_a=True, check_finite=False)
+        fluid_matrix = self.fluid_matrix(markers, dt)
+        # a prescribed motion (C = 0) with an unchanged A and dt has the same M as the last step
+        key = (self.assemblies, dt)
+        if mobility is None and self._lu_key == key:
+            lu = self._lu
+        else:
+            M = fluid_matrix + C
+            M.flat[::n2 + 1] += alpha
+            lu = scipy.linalg.lu_factor(M, overwrite_a=True, check_finite=False)
+            self._lu, self._lu_key = lu, (key if mobility is None else None)
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
@@ -545,4 +567,34 @@ class StrongCoupling:
             if not np.isfinite(residual):
                 raise ValueError(f"the coupled force is not finite after {iteration + 1} corrections"
                                  " (non-finite flow, body velocity or mobility)")
-        raise CouplingNotConverged(residual, self.max_iterations)
+        raise CouplingNotConverged(residual, self.max_iterations, *self._diagnose(u_star, v_star, markers, dt))
+
+    def _diagnose(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
+                  dt: float) -> tuple[float, str]:
+        """Reference speed and likely cause of a coupling that did not converge, in the order
+        they were met in practice: an unstable flow (the cylinder at Re 40, D/24, dt = h/6
+        blows up in 20 steps and the coupling fails on the blown-up flow), points closer
+        than the kernel resolves, and a poor preconditioner."""
+        fluid = self.fluid
+        reference = float(np.max(np.abs(fluid.bc.velocity)))
+        cfl = dt * _courant_rate(u_star, v_star, fluid.inv_dx, fluid.inv_dy)
+        if not np.isfinite(np.sum(u_star) + np.sum(v_star)):
+            cfl = float("inf")
+        if reference <= 0:
+            reference = cfl / dt * min(fluid.grid.core_spacing) if np.isfinite(cfl) else float("nan")
+        limit = fluid.stable_cfl(dt)
+        if not cfl <= limit:
+            return reference, (
+                f"the flow is unstable: the predicted flow's advective CFL {cfl:.3g} exceeds the largest "
+                f"stable {limit:.3g} at viscous number nu dt/h^2 = {fluid.viscous_number(dt):.3g} "
+                f"(dt = {dt:.4g}); lower dt (FluidSolver.largest_stable_dt, with a margin)")
+        h = float(np.sqrt(np.prod(fluid.grid.core_spacing)))
+        if markers.size > 1:
+            spacing = float(np.min(np.linalg.norm(np.diff(markers.points, axis=0), axis=1))) / h
+            if spacing < 0.6:
+                return reference, (f"neighbouring points {spacing:.2f} cells apart (keep >= 0.6) make the "
+                                   "coupling nearly singular")
+        return reference, ("the preconditioner is far from the exact operator (points near the domain "
+                           "boundary or the stretched cells, a stale matrix with refresh_distance > 0, a "
+                           f"mobility that changes much within a step) or max_iterations = {self.max_iterations} "
+                           "is too small")

@@ -67,7 +67,7 @@ import numpy as np
 
 from .errors import SimulationDiverged
 from .finray import BilaminarRay, BilaminarRayParams, RayState, StructureDivergedError
-from .fluid import FlowBoundaries, FlowState, FluidSolver
+from .fluid import MAX_VISCOUS_NUMBER, FlowBoundaries, FlowState, FluidSolver, stable_cfl
 from .grid import Grid
 from .ib import CouplingNotConverged, CouplingResult, Markers, StrongCoupling
 from .kinematics import PitchPlunge
@@ -104,10 +104,14 @@ class FinRayConfig:
     x = -0.75 L up to epsilon ~ 0.015. (Measured: with the core +-1 L a random policy
     of the paper's action bound drove the tip beyond |y| = 0.9 L within 52 control
     steps.)"""
-    stretch_ratio: float = 1.1
+    stretch_ratio: float = 1.3
     """Largest growth factor of cells outside the core; 1 gives a uniform grid over the
-    whole domain (measured: 1.05 and 1.1 give the same first-cycle thrust and power to
-    4 digits, with 1.1 needing 25 % fewer cells)."""
+    whole domain. Measured against 1.1 (the default before solver revision 3, 187 x 170
+    cells; ``python benchmarks/fsi_step.py``): 1.3 (147 x 130 cells, 40 % fewer) changes
+    first-cycle thrust by +0.04 % and power by +0.03 %, and the four-cycle totals of the
+    unactuated ray and the two best sinusoids by -1.4 to -0.05 % (thrust) and -0.6 to
+    -0.01 % (power); 1.05 and 1.1 agree to 4 digits. The far field carries a smooth,
+    nearly potential flow, and the wake has decayed by the time it leaves the core."""
     ray: BilaminarRayParams = field(default_factory=BilaminarRayParams)
     """Dimensions and materials of the bilaminar ray."""
     n_elements: int = 40
@@ -235,8 +239,10 @@ class FinRaySimulation:
     def __init__(self, config: FinRayConfig | None = None, epsilon: float = 0.0) -> None:
         self.config = c = config or FinRayConfig()
         self.grid = c.grid()
+        # the envelope is checked here, with the sub-steps this simulation may take
         self.fluid = FluidSolver(self.grid, c.viscosity, c.dt,
-                                 FlowBoundaries(velocity=(c.inflow_speed, 0.0)), c.density)
+                                 FlowBoundaries(velocity=(c.inflow_speed, 0.0)), c.density, check=False)
+        self._check_envelope()
         self.ray = BilaminarRay(c.ray, c.n_elements)
         self.coupling = StrongCoupling(self.fluid, c.coupling_tolerance,
                                        c.max_coupling_iterations, c.refresh_distance)
@@ -284,7 +290,7 @@ class FinRaySimulation:
         c = self.config
         if self._cfl is None:
             self._cfl = self.fluid.cfl(c.dt)
-        k = min(c.max_substeps, max(1, int(np.ceil(self._cfl / c.substep_cfl - 1e-12))))
+        k = min(c.max_substeps, self._substeps_needed(self._cfl))
         h = c.dt / k
         start_epsilon = self.epsilon
         thrust = power = slip = 0.0
@@ -308,6 +314,39 @@ class FinRaySimulation:
             slip=slip,
             substeps=k,
         )
+
+    # -- stability envelope -------------------------------------------------------------------
+    def _cfl_bound(self, dt: float, target: float) -> float:
+        """``target`` (``substep_cfl`` or ``max_cfl``, chosen for inviscid flow) scaled down by
+        the viscous number of a step ``dt``: the explicit step's stable CFL falls from 0.58
+        to 0 as ``nu dt / h^2`` rises to 1/8 (:func:`.fluid.stable_cfl`). The fin ray in water
+        (``nu dt / h^2 = 3.5e-4``) keeps ``target``."""
+        return min(target, target * self.fluid.stable_cfl(dt) / stable_cfl(0.0))
+
+    def _substeps_needed(self, cfl: float) -> int:
+        """Fewest equal sub-steps of ``dt`` whose CFL ``cfl / k`` is within the sub-step bound
+        (``max_substeps + 1`` if none up to ``max_substeps`` is)."""
+        c = self.config
+        k = max(1, int(np.ceil(cfl / c.substep_cfl - 1e-12)))
+        while k <= c.max_substeps and not cfl / k <= self._cfl_bound(c.dt / k, c.substep_cfl):
+            k += 1
+        return k
+
+    def _check_envelope(self) -> None:
+        """Refuse, before a run, a setup whose inflow alone is unstable even at the smallest
+        allowed sub-step (viscous number at or beyond 1/8, or the CFL beyond the stable one
+        at that viscous number, :func:`.fluid.stable_cfl`)."""
+        c, fluid = self.config, self.fluid
+        dt_sub = c.dt / c.max_substeps
+        d, cfl = fluid.viscous_number(dt_sub), fluid.cfl(dt_sub)
+        limit = fluid.stable_cfl(dt_sub)
+        if d >= MAX_VISCOUS_NUMBER or not cfl <= limit:
+            raise ValueError(
+                f"the step is unstable even split into max_substeps = {c.max_substeps} sub-steps of "
+                f"{dt_sub:.4g} s: viscous number nu dt/h^2 = {d:.4g} (limit {MAX_VISCOUS_NUMBER}) leaves "
+                f"a stable advective CFL of {limit:.4g}, and the inflow alone has CFL {cfl:.4g}; lower "
+                f"dt (below {c.max_substeps * fluid.largest_stable_dt():.4g} s for the inflow alone, with "
+                "a margin for the faster flow round the ray), coarsen the grid or raise max_substeps")
 
     def _substep(self, dt: float, epsilon: float) -> tuple[float, float, int, float, int]:
         """Phases 1-6 over ``dt``: thrust, power, coupling passes, slip, corrections."""
@@ -352,7 +391,7 @@ class FinRaySimulation:
                 load_ref = -result.force
         except CouplingNotConverged as error:
             raise SimulationDiverged(self.step_index, "coupling_residual", error.residual,
-                                     c.coupling_tolerance) from error
+                                     c.coupling_tolerance, detail=error.cause) from error
         except StructureDivergedError as error:
             raise SimulationDiverged(self.step_index, "structure") from error
         except ValueError as error:  # the structure rejects a non-finite load
@@ -370,8 +409,9 @@ class FinRaySimulation:
         self._cfl = cfl * c.dt / dt  # at the nominal step: decides the next step's sub-steps
         if not (np.isfinite(cfl) and np.all(np.isfinite(result.force))):
             raise SimulationDiverged(self.step_index, "nan")
-        if not cfl <= c.max_cfl:
-            raise SimulationDiverged(self.step_index, "cfl", cfl, c.max_cfl)
+        bound = self._cfl_bound(dt, c.max_cfl)
+        if not cfl <= bound:
+            raise SimulationDiverged(self.step_index, "cfl", cfl, bound)
         if not slip <= c.max_slip:
             raise SimulationDiverged(self.step_index, "coupling_residual", slip, c.max_slip)
 
