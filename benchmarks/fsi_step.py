@@ -1,19 +1,31 @@
-"""Benchmark of the fin-ray FSI solver on one core: step, episode, pressure solve, memory.
+"""Benchmark of the fin-ray FSI solver on one core: episode time against the target, the
+cost of each phase of a step, the accuracy against the solver before the speed-up.
 
-    python benchmarks/fsi_step.py [--steps 200] [--full-episode]
+    python benchmarks/fsi_step.py                 # all of it (~3 min on a quiet 2-core machine)
+    python benchmarks/fsi_step.py --no-accuracy   # timing only (~1 min)
+    python benchmarks/fsi_step.py --grids         # also: cost and thrust at 32/48/64 cells per L
 
-For the default resolution (32 cells per ray length, 40 ray elements), twice it in
-each direction (64, 80), and the default spacing on a uniform 6 L x 4 L grid (DCT
-pressure solve instead of the dense one of stretched grids): wall time per numerical step (mean over ``--steps``
-after a warm-up of 50 steps from the impulsive start), the 4000-step episode time
-(measured with ``--full-episode`` at the default resolution, else extrapolated),
-one pressure solve on the same grid (wall and CPU time: on a shared machine the CPU
-time of this process is the fairer figure), and memory: the peak of the Python/numpy
-allocations of building the simulation and its first 50 steps (tracemalloc, which is
-off while timing) and the process's peak resident set (interpreter, numba, LLVM and
-the earlier cases of the run included; the kernels are compiled in a child process
-first, so compilation does not count). Writes
-``benchmarks/results/fsi_step.{json,csv,png}``.
+Timing (CPU time of this process, one thread; the machine is shared, so the load average
+is recorded before and after, and every ratio is measured within the run):
+
+* ``episode``: whole ``aptrl/FinRay-v0`` episodes (default options, 80 control steps =
+  4000 numerical steps of 0.5 ms) of the unactuated ray and of the best-thrust sinusoid
+  (which takes sub-steps where its flow is fast), against the issue's target of 5 s and
+  the moonshot of 2 s.
+* ``phases``: one step split into its phases (exclusive CPU time per step, averaged over
+  ``--steps`` steps after a warm-up), by wrapping the solver's methods; the wrappers add
+  ~1 us each.
+* ``reference``: with ``--reference COMMIT`` (default: ``80ebbe2``, the solver before
+  issue 12) the same step loop of that commit's solver, run from ``git archive`` in a
+  child process in this run, for a speed-up measured under the same load.
+
+Accuracy (``--no-accuracy`` skips it): first-cycle mean thrust and power of the sinusoid
+0.004 sin(2 pi f t) from the impulsive start (band 1 %), and the four-cycle totals of the
+unactuated ray and of the two best sinusoids of the baseline (bands 5 % on thrust and 3 % on
+power), against the values of the solver at 80ebbe2 (``REFERENCE`` below, measured with
+this script's own functions on that commit).
+
+Writes ``benchmarks/results/fsi_step.{json,csv,png}`` (and ``fsi_grid.json`` with ``--grids``).
 """
 
 from __future__ import annotations
@@ -24,109 +36,324 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
     os.environ[_var] = "1"  # one core, as an env worker runs
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import csv  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
-import timeit  # noqa: E402
-import tracemalloc  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from aptrl.solvers.fsi import REVISION, finray, fluid, ib, poisson, simulation  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
+REPO = Path(__file__).resolve().parent.parent
 EPISODE_STEPS = 4000
+TARGET_S, MOONSHOT_S = 5.0, 2.0
+
+#: The solver at 80ebbe2 (revision 2, 187 x 170 cells), measured with :func:`first_cycle` and
+#: :func:`four_cycles` of this script on that commit (identical to
+#: docs/results/baseline-finray/best.json of that revision to 13 digits).
+REFERENCE = {
+    "commit": "80ebbe2",
+    "first_cycle": {"thrust": 0.028643960300942736, "power": 0.16831859251293044},
+    "unactuated": {"total_thrust": 188.6235107686464, "total_power": 1049.4545107688414},
+    "best_thrust": {"total_thrust": 418.5032105564576, "total_power": 3972.3810473470494},
+    "best_efficiency": {"total_thrust": 69.1193481360776, "total_power": 326.8539596082869},
+}
+BANDS = {"first_cycle": (0.01, 0.01), "four_cycles": (0.05, 0.03)}  # (thrust, power), relative
+CASES = {"unactuated": (0.0, 0.0), "best_thrust": (0.003, 270.0), "best_efficiency": (0.0014, 45.0)}
+
+#: (label, class, method): the phases of a step, in the order of the simulation's doc
+PHASES = [
+    ("markers (kernel stencils)", ib.Markers, "build"),
+    ("momentum (predict)", fluid.FluidSolver, "predict"),
+    ("structure linearisation", finray.BilaminarRay, "mobility"),
+    ("coupling assembly (lattice Green)", ib.StrongCoupling, "fluid_matrix"),
+    ("pressure forward + line solves", poisson.PoissonSolver, "solve_spectral"),
+    ("pressure on the ray's box", poisson.PoissonSolver, "synthesise_box"),
+    ("pressure synthesis", poisson.PoissonSolver, "synthesise"),
+    ("coupling (LU, spreading, rest)", ib.StrongCoupling, "solve"),
+    ("structure step", finray.BilaminarRay, "step"),
+    ("checks (CFL, blow-up)", simulation.FinRaySimulation, "_check"),
+]
 
 
-def epsilon(step: int, dt: float) -> float:
-    """A sinusoidal root offset of the paper's range (the cost does not depend on it)."""
-    return 0.004 * np.sin(2 * np.pi * 2.0 * step * dt)
+def sinusoid(t: float, epsilon0: float = 0.004, phi: float = 0.0, f: float = 2.0) -> float:
+    return epsilon0 * float(np.sin(2 * np.pi * f * t + phi))
 
 
-def measure(label: str, config: FinRayConfig, steps: int, full_episode: bool) -> dict:
-    tracemalloc.start()  # memory of building and stepping; off while timing (it slows numpy)
+def cpu_name() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor() or platform.machine()
+    name = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
+                platform.machine())
+    flags = next((line for line in out.splitlines() if line.startswith("Flags")), "")
+    extras = [f for f in ("amx_bf16", "amx_tile", "avx512_bf16", "avx512f") if f in flags.split()]
+    return f"{name} ({', '.join(extras) or 'no AVX-512/AMX'})"
+
+
+# -- timing -----------------------------------------------------------------------------------
+@contextlib.contextmanager
+def phase_timer(totals: dict[str, float]) -> Iterator[None]:
+    """Accumulate the exclusive CPU time of each phase's method into ``totals`` (s)."""
+    stack: list[float] = []
+    saved = []
+
+    def wrap(label: str, function, is_classmethod: bool):
+        def timed(*args, **kwargs):
+            start = time.process_time()
+            stack.append(0.0)
+            try:
+                return function(*args, **kwargs)
+            finally:
+                elapsed = time.process_time() - start
+                inner = stack.pop()
+                totals[label] = totals.get(label, 0.0) + elapsed - inner
+                if stack:
+                    stack[-1] += elapsed
+        return classmethod(timed) if is_classmethod else timed
+
+    for label, cls, name in PHASES:
+        original = cls.__dict__[name]
+        saved.append((cls, name, original))
+        if isinstance(original, classmethod):
+            setattr(cls, name, wrap(label, original.__func__, True))
+        else:
+            setattr(cls, name, wrap(label, original, False))
+    try:
+        yield
+    finally:
+        for cls, name, original in saved:
+            setattr(cls, name, original)
+
+
+def step_loop(config: FinRayConfig, steps: int, warm_up: int = 50) -> dict:
+    """CPU ms per step (median and min over blocks of 50) and the phases of ``steps`` more."""
     sim = FinRaySimulation(config)
-    for k in range(50):
-        sim.step(epsilon(k + 1, config.dt))
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    start, start_cpu = time.perf_counter(), time.process_time()
-    passes = iterations = 0
-    for k in range(50, 50 + steps):
-        r = sim.step(epsilon(k + 1, config.dt))
-        passes, iterations = passes + r.passes, iterations + r.iterations
-    step_s = (time.perf_counter() - start) / steps
-    step_cpu_s = (time.process_time() - start_cpu) / steps
-    episode_s, episode_cpu_s, measured = step_s * EPISODE_STEPS, step_cpu_s * EPISODE_STEPS, False
-    if full_episode:
-        sim.reset()
-        start, start_cpu = time.perf_counter(), time.process_time()
-        for k in range(EPISODE_STEPS):
-            sim.step(epsilon(k + 1, config.dt))
-        episode_s, measured = time.perf_counter() - start, True
-        episode_cpu_s = time.process_time() - start_cpu
-    rhs = np.random.default_rng(0).standard_normal(sim.grid.shape)
-    solve_s = min(timeit.repeat(lambda: sim.fluid.poisson.solve(rhs), number=50, repeat=5)) / 50
-    cpu = timeit.Timer(lambda: sim.fluid.poisson.solve(rhs), timer=time.process_time)
-    solve_cpu_s = min(cpu.repeat(number=50, repeat=5)) / 50
-    return {
-        "case": label,
-        "cells_per_length": config.cells_per_length,
-        "n_elements": config.n_elements,
-        "grid": list(sim.grid.shape),
-        "step_ms": 1e3 * step_s,
-        "step_cpu_ms": 1e3 * step_cpu_s,
-        "pressure_solve_ms": 1e3 * solve_s,
-        "pressure_solve_cpu_ms": 1e3 * solve_cpu_s,
-        "step_over_solve": step_s / solve_s,
-        "step_over_solve_cpu": step_cpu_s / solve_cpu_s,
-        "episode_s": episode_s,
-        "episode_cpu_s": episode_cpu_s,
-        "episode_measured": measured,
-        "mean_coupling_passes": passes / steps,
-        "mean_coupling_corrections": iterations / steps,
-        "python_peak_mb": peak / 2**20,
-        "process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-    }
+    k = 0
+    for _ in range(warm_up):
+        k += 1
+        sim.step(sinusoid(k * config.dt))
+    blocks = []
+    for _ in range(max(1, steps // 50)):
+        start = time.process_time()
+        for _ in range(50):
+            k += 1
+            sim.step(sinusoid(k * config.dt))
+        blocks.append((time.process_time() - start) / 50)
+    totals: dict[str, float] = {}
+    start = time.process_time()
+    with phase_timer(totals):
+        for _ in range(steps):
+            k += 1
+            sim.step(sinusoid(k * config.dt))
+    timed = (time.process_time() - start) / steps
+    phases = {label: 1e3 * totals.get(label, 0.0) / steps for label, _, _ in PHASES}
+    phases["other (step, sub-step logic, results)"] = 1e3 * timed - sum(phases.values())
+    return {"grid": list(sim.grid.shape), "step_cpu_ms": 1e3 * float(np.median(blocks)),
+            "step_cpu_ms_min": 1e3 * min(blocks), "timed_step_cpu_ms": 1e3 * timed, "phases_ms": phases}
+
+
+def episode(case: tuple[float, float]) -> dict:
+    """One FinRay-v0 episode (default options) with a prescribed sinusoid; CPU and wall time."""
+    from aptrl.baselines.sinusoid import Case
+    from aptrl.envs.finray import FinRayEnv
+
+    c = Case(*case)
+    env = FinRayEnv()
+    env.reset(options={"epsilon": c.offset(env, 0)[0]})
+    substeps = 0
+    inner = env.sim.step
+
+    def counting(epsilon: float):
+        nonlocal substeps
+        r = inner(epsilon)
+        substeps += r.substeps
+        return r
+
+    env.sim.step = counting  # instance attribute: the env calls sim.step
+    start, start_wall = time.process_time(), time.perf_counter()
+    thrust = power = 0.0
+    for i in range(env.n_control):
+        _, _, _, _, info = env.step_prescribed(c.offset(env, i + 1))
+        if info.get("aborted"):
+            raise RuntimeError(f"episode {case} aborted: {info['aborted']}")
+        thrust, power = thrust + info["thrust"], power + info["power"]
+    return {"epsilon0": c.epsilon0, "phi_deg": c.phi_deg, "cpu_s": time.process_time() - start,
+            "wall_s": time.perf_counter() - start_wall, "numerical_steps": env.n_control * env.n,
+            "sub_steps": substeps, "total_thrust": thrust, "total_power": power}
+
+
+_REFERENCE_LOOP = """
+import os, sys, time, json
+for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[v] = "1"
+import numpy as np
+from aptrl.solvers.fsi.simulation import FinRaySimulation
+sim = FinRaySimulation()
+k = 0
+def eps(k): return 0.004 * float(np.sin(2 * np.pi * 2.0 * k * sim.config.dt))
+for _ in range(50):
+    k += 1; sim.step(eps(k))
+blocks = []
+for _ in range(int(sys.argv[1]) // 50):
+    t = time.process_time()
+    for _ in range(50):
+        k += 1; sim.step(eps(k))
+    blocks.append((time.process_time() - t) / 50)
+print(json.dumps({"grid": list(sim.grid.shape), "step_cpu_ms": 1e3 * float(np.median(blocks)),
+                  "step_cpu_ms_min": 1e3 * min(blocks)}))
+"""
+
+
+def reference_loop(commit: str, steps: int) -> dict | None:
+    """:func:`step_loop`'s timing of the solver at ``commit`` (git archive, child process)."""
+    with tempfile.TemporaryDirectory(prefix="fsi-step-ref-") as tmp:
+        try:
+            archive = subprocess.run(["git", "-C", str(REPO), "archive", commit, "src"],
+                                     capture_output=True, check=True).stdout
+            subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        except (OSError, subprocess.CalledProcessError) as error:
+            print(f"reference {commit} skipped: {error}", file=sys.stderr)
+            return None
+        env = {**os.environ, "PYTHONPATH": str(Path(tmp) / "src"), "NUMBA_CACHE_DIR": str(Path(tmp) / "numba")}
+        out = subprocess.run([sys.executable, "-c", _REFERENCE_LOOP, str(steps)], env=env,
+                             capture_output=True, text=True)
+        if out.returncode != 0:
+            print(f"reference {commit} failed:\n{out.stderr[-2000:]}", file=sys.stderr)
+            return None
+        return {"commit": commit, **json.loads(out.stdout.strip().splitlines()[-1])}
+
+
+# -- accuracy ---------------------------------------------------------------------------------
+def first_cycle(config: FinRayConfig | None = None) -> dict:
+    """Mean thrust (N/m) and power (W/m) over the first cycle of 0.004 sin(2 pi f t) from rest."""
+    config = config or FinRayConfig()
+    sim = FinRaySimulation(config)
+    n = round(config.motion.period / config.dt)
+    thrust = power = 0.0
+    start = time.process_time()
+    for k in range(n):
+        r = sim.step(sinusoid((k + 1) * config.dt))
+        thrust, power = thrust + r.thrust / n, power + r.power / n
+    return {"thrust": thrust, "power": power, "grid": list(sim.grid.shape),
+            "cpu_ms_per_step": 1e3 * (time.process_time() - start) / n}
+
+
+def four_cycles(case: tuple[float, float]) -> dict:
+    """Four-cycle totals of C_T and C_P of the baseline's episode for ``case`` (epsilon0, phi)."""
+    from aptrl.baselines.sinusoid import Case, run_case
+
+    r = run_case(Case(*case), {})
+    if r["failed"]:
+        raise RuntimeError(f"case {case} failed: {r['failed']}")
+    return {"total_thrust": r["total_thrust"], "total_power": r["total_power"]}
+
+
+def accuracy() -> dict:
+    out: dict = {"first_cycle": first_cycle()}
+    for name, case in CASES.items():
+        out[name] = four_cycles(case)
+    checks = {}
+    for name, values in out.items():
+        ref = REFERENCE[name]
+        bands = BANDS["first_cycle" if name == "first_cycle" else "four_cycles"]
+        for (key, band) in zip(("thrust", "power") if name == "first_cycle" else ("total_thrust", "total_power"),
+                               bands, strict=True):
+            change = values[key] / ref[key] - 1.0
+            checks[f"{name}.{key}"] = {"value": values[key], "reference": ref[key], "change": change,
+                                       "band": band, "pass": abs(change) <= band}
+    return {"values": out, "checks": checks, "all_pass": all(c["pass"] for c in checks.values())}
+
+
+def grid_study() -> dict:
+    """Cost and first-cycle thrust/power at 32, 48 and 64 cells per L (Richardson from 32/48/64)."""
+    rows = []
+    for n in (32, 48, 64):
+        config = dataclasses.replace(FinRayConfig(), cells_per_length=n, n_elements=round(n * 40 / 32))
+        rows.append({"cells_per_length": n, **first_cycle(config)})
+    (t1, p1), (t2, p2), (t3, p3) = ((r["thrust"], r["power"]) for r in rows)
+    out: dict = {"rows": rows}
+    for key, (a, b, c) in (("thrust", (t1, t2, t3)), ("power", (p1, p2, p3))):
+        ratio = (b - a) / (c - b) if c != b else float("nan")
+        # spacing ratios 1.5 then 4/3: solve (b - a) / (c - b) = (1 - 1.5^-p) / (1.5^-p - 2^-p)
+        order = float("nan")
+        if ratio > 0:
+            lo, hi = 0.05, 8.0
+            g = lambda p: (1 - 1.5 ** -p) / (1.5 ** -p - 2.0 ** -p) - ratio  # noqa: E731
+            if g(lo) * g(hi) < 0:
+                for _ in range(100):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if g(lo) * g(mid) > 0 else (lo, mid)
+                order = 0.5 * (lo + hi)
+        extrapolated = c + (c - b) / ((64 / 48) ** order - 1) if np.isfinite(order) else float("nan")
+        out[key] = {"observed_order": order, "richardson": extrapolated,
+                    "error_of": {str(r["cells_per_length"]): r[key] / extrapolated - 1 for r in rows}}
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--full-episode", action="store_true")
+    parser.add_argument("--steps", type=int, default=400, help="steps of the phase breakdown")
+    parser.add_argument("--reference", default="80ebbe2", help="commit to time in the same run ('' skips)")
+    parser.add_argument("--no-accuracy", action="store_true")
+    parser.add_argument("--grids", action="store_true", help="cost and thrust at 32/48/64 cells per L")
     args = parser.parse_args()
-    # Compile (and cache) the numba kernels in a child first: a first run's compilation
-    # (LLVM) would otherwise count ~60 MB towards this process's peak memory.
-    warm_up = ("from aptrl.solvers.fsi.simulation import FinRaySimulation; s = FinRaySimulation(); "
-               "[s.step(0.0) for _ in range(3)]")
-    subprocess.run([sys.executable, "-c", warm_up], check=True)
-    rows = [
-        measure("default (stretched, dense FDM)", FinRayConfig(), args.steps, args.full_episode),
-        measure("2x resolution", FinRayConfig(cells_per_length=64, n_elements=80), args.steps,
-                False),
-        # the same core spacing on a uniform 6 L x 4 L grid: DCT pressure solve, smaller domain
-        measure("uniform 6Lx4L (DCT)", FinRayConfig(upstream=1.5, downstream=4.5,
-                                                    half_height=2.0, stretch_ratio=1.0),
-                args.steps, False),
-    ]
-    meta = {"machine": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "python": platform.python_version(),
-            "load_average_after": os.getloadavg(), "command": "python benchmarks/fsi_step.py"
-            + (" --full-episode" if args.full_episode else "") + f" --steps {args.steps}"}
+    # compile (and cache) the numba kernels in a child first, so no compilation is timed
+    warm = ("from aptrl.solvers.fsi.simulation import FinRaySimulation; s = FinRaySimulation(); "
+            "[s.step(0.0) for _ in range(3)]")
+    subprocess.run([sys.executable, "-c", warm], check=True)
+    load_before = os.getloadavg()
+    result: dict = {"meta": {
+        "cpu": cpu_name(), "cpus": os.cpu_count(), "python": platform.python_version(),
+        "numpy": np.__version__, "solver_revision": REVISION, "load_average_before": load_before,
+        "command": "python " + " ".join(["benchmarks/fsi_step.py", *sys.argv[1:]]),
+        "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+                                     capture_output=True, text=True).stdout.strip()}}
+    result["step"] = step_loop(FinRayConfig(), args.steps)
+    print(json.dumps(result["step"], indent=1), flush=True)
+    if args.reference:
+        result["reference_step"] = reference_loop(args.reference, args.steps)
+        if result["reference_step"]:
+            result["speedup_per_step"] = result["reference_step"]["step_cpu_ms"] / result["step"]["step_cpu_ms"]
+        print(json.dumps(result["reference_step"]), flush=True)
+    result["episodes"] = [episode(CASES[name]) | {"case": name} for name in ("unactuated", "best_thrust")]
+    for e in result["episodes"]:
+        e["target_s"], e["moonshot_s"] = TARGET_S, MOONSHOT_S
+        e["meets_target"], e["meets_moonshot"] = e["cpu_s"] <= TARGET_S, e["cpu_s"] <= MOONSHOT_S
+        print(json.dumps(e), flush=True)
+    if not args.no_accuracy:
+        result["accuracy"] = accuracy()
+        print(json.dumps(result["accuracy"]["checks"], indent=1), flush=True)
+    if args.grids:
+        grids = grid_study()
+        (RESULTS / "fsi_grid.json").write_text(json.dumps({"meta": result["meta"], **grids}, indent=2) + "\n")
+        print(json.dumps(grids, indent=1), flush=True)
+    result["meta"]["load_average_after"] = os.getloadavg()
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "fsi_step.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
+    (RESULTS / "fsi_step.json").write_text(json.dumps(result, indent=2) + "\n")
     with open(RESULTS / "fsi_step.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k != "grid"] + ["grid"])
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({**row, "grid": "x".join(map(str, row["grid"]))})
-    for row in rows:
-        print(json.dumps(row))
+        writer = csv.writer(f)
+        writer.writerow(["phase", "cpu_ms_per_step"])
+        for label, value in result["step"]["phases_ms"].items():
+            writer.writerow([label, f"{value:.4f}"])
+        writer.writerow(["step (median of 50-step blocks)", f"{result['step']['step_cpu_ms']:.4f}"])
+        for e in result["episodes"]:
+            writer.writerow([f"episode {e['case']} (cpu s)", f"{e['cpu_s']:.3f}"])
+    plot(result)
+
+
+def plot(result: dict) -> None:
     try:
         import matplotlib
 
@@ -134,19 +361,33 @@ def main() -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    fig, ax = plt.subplots(figsize=(7, 4))
-    labels = [f"{r['case'].split(' (')[0]}\n{r['grid'][0]}x{r['grid'][1]}" for r in rows]
-    x = np.arange(len(rows))
-    ax.bar(x - 0.2, [r["step_cpu_ms"] for r in rows], 0.4, label="one FSI step")
-    ax.bar(x + 0.2, [4 * r["pressure_solve_cpu_ms"] for r in rows], 0.4,
-           label="4 x pressure solve")
-    ax.set_xticks(x, labels)
-    ax.set_ylabel("CPU ms (one core)")
-    ax.set_yscale("log")
-    ax.set_title("fin-ray FSI step cost")
-    ax.legend()
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.6, 1]})
+    phases = result["step"]["phases_ms"]
+    labels = list(phases)
+    ax.barh(range(len(labels)), [phases[k] for k in labels], color="tab:blue")
+    ax.set_yticks(range(len(labels)), labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("CPU ms per step (one core)")
+    grid = "x".join(map(str, result["step"]["grid"]))
+    ax.set_title(f"one step, {grid} cells: {result['step']['step_cpu_ms']:.2f} ms", fontsize=10)
+    names = [e["case"] for e in result["episodes"]]
+    values = [e["cpu_s"] for e in result["episodes"]]
+    ref = result.get("reference_step")
+    if ref:
+        names.insert(0, f"{ref['commit']} (est.)")
+        values.insert(0, ref["step_cpu_ms"] * EPISODE_STEPS / 1e3)
+    bx.bar(range(len(names)), values, color=["tab:gray"] * (len(names) - len(result["episodes"]))
+           + ["tab:blue"] * len(result["episodes"]))
+    bx.axhline(TARGET_S, color="tab:red", ls="--", label="target 5 s")
+    bx.axhline(MOONSHOT_S, color="tab:green", ls=":", label="moonshot 2 s")
+    bx.set_xticks(range(len(names)), names, fontsize=8)
+    bx.set_ylabel("CPU s per FinRay-v0 episode")
+    load = result["meta"]["load_average_before"]
+    bx.set_title(f"episode (load {load[0]:.1f} before)", fontsize=10)
+    bx.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(RESULTS / "fsi_step.png", dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -519,7 +519,8 @@ def _node_kinematics(theta, omega, acc, h, root_pos, root_vel, root_acc):
 
 @njit(cache=True, error_model="numpy")
 def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
-    """C = J' K^{-1} J^T W (2(n+1), 2(n+1)), node-major (x0, y0, x1, y1, ...).
+    """C = J' K^{-1} J^T W (2(n+1), 2(n+1)), node-major (x0, y0, x1, y1, ...), and
+    K^{-1} J^T W (n, 2(n+1)), the change of the element angles per unit change of load.
 
     J^T W maps a unit load at node i to the generalized force h n_j ds_i on every element
     j before i; J' maps dtheta_j to the velocity change h (c_v n_j - omega_j e_j) of
@@ -548,7 +549,7 @@ def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
         for c in range(m):
             row_x[c] = above_x[c] + dvx * xj[c]
             row_y[c] = above_y[c] + dvy * xj[c]
-    return coupling
+    return coupling, x
 
 
 # ---------------------------------------------------------------------------------------
@@ -723,7 +724,8 @@ class BilaminarRay:
         fails (the state is then left unchanged).
         """
         dt, offset, force = self._check_step_input(dt, root, epsilon, load)
-        theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False)
+        guess = self._linear_guess(dt, root, offset, np.asarray(load, dtype=float))
+        theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False, guess)
         self._set(
             theta,
             omega,
@@ -762,7 +764,11 @@ class BilaminarRay:
         dt, offset, force = self._check_step_input(dt, root, epsilon, load_ref)
         theta, omega, _, _, tangent = self._solve_step(dt, root, offset, force, True)
         c_v = self._gamma / (self._beta_n * dt)
-        coupling = _mobility_matrix(theta, omega, c_v, self.element_length, self.weights, tangent)
+        coupling, angles_per_load = _mobility_matrix(theta, omega, c_v, self.element_length, self.weights, tangent)
+        # the linearisation also predicts the angles of a step under a nearby load: step()
+        # starts its Newton iteration there (one correction instead of two; same solution)
+        self._linearisation = (dt, root, offset, self.step_count, theta, angles_per_load,
+                               np.array(load_ref, dtype=float))
         _, velocities, _ = self._kinematics(theta, omega, np.zeros_like(theta), root)
         u_free = velocities - (coupling @ np.asarray(load_ref, dtype=float).ravel()).reshape(-1, 2)
         return u_free, coupling
@@ -893,7 +899,16 @@ class BilaminarRay:
             offset,
         )
 
-    def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_tangent: bool):
+    def _linear_guess(self, dt: float, root: RootState, offset: float, load: np.ndarray) -> np.ndarray | None:
+        """Angle increment predicted by the last :meth:`mobility` for this very step, or None."""
+        lin = self._linearisation
+        if lin is None or lin[0] != dt or lin[1] is not root or lin[2] != offset or lin[3] != self.step_count:
+            return None
+        _, _, _, _, theta, angles_per_load, load_ref = lin
+        return theta - self.angles + angles_per_load @ (load - load_ref).ravel()
+
+    def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_tangent: bool,
+                    guess: np.ndarray | None = None):
         """Generalized-alpha predictor and Newton solve of R(theta_{n+1}) = 0.
 
         Post-condition: (theta, omega, acc, aux, tangent) at t + dt with acc the true
@@ -910,8 +925,8 @@ class BilaminarRay:
         acc_0 = ((1.0 - am) * aux_0 + am * aux_n - af * acc_n) / (1.0 - af)
         c_v = gamma / (beta_n * dt)
         c_a = (1.0 - am) / ((1.0 - af) * beta_n * dt**2)
-        # Predictor: second-order Taylor step.
-        guess = dt * omega_n + 0.5 * dt**2 * acc_n
+        if guess is None:  # predictor: second-order Taylor step
+            guess = dt * omega_n + 0.5 * dt**2 * acc_n
         root_acc = np.asarray(root.acceleration, dtype=float)
         increment, iterations, norm = _newton(
             theta_n,
@@ -961,6 +976,7 @@ class BilaminarRay:
 
     def _store(self, theta, omega, acc, aux, root, offset, time, step_count) -> None:
         """Post-condition: state and the node kinematics derived from it are current."""
+        self._linearisation: tuple | None = None  # mobility() about a former state is no guess
         self.angles, self.angular_velocities, self._acc, self._aux = theta, omega, acc, aux
         self._root, self._offset = root, float(offset)
         self.epsilon = self._offset / self.params.length

@@ -446,6 +446,22 @@ class CouplingResult:
     iterations: int
 
 
+def _getrf(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LU factors of ``M`` (overwritten), LAPACK directly: scipy's ``lu_factor`` wrapper costs
+    as much as the factorisation of the 82 x 82 coupling matrix."""
+    lu, piv, info = scipy.linalg.lapack.dgetrf(M, overwrite_a=True)
+    if info < 0:
+        raise ValueError(f"dgetrf: illegal argument {-info}")
+    return lu, piv  # info > 0 (exactly singular): the residual check reports the failure
+
+
+def _getrs(lu: tuple[np.ndarray, np.ndarray], b: np.ndarray) -> np.ndarray:
+    x, info = scipy.linalg.lapack.dgetrs(*lu, b)
+    if info != 0:
+        raise ValueError(f"dgetrs: illegal argument {-info}")
+    return x
+
+
 class StrongCoupling:
     """Lagrangian force that makes the projected velocity meet the body (module doc).
 
@@ -542,12 +558,12 @@ class StrongCoupling:
         else:
             M = fluid_matrix + C
             M.flat[::n2 + 1] += alpha
-            lu = scipy.linalg.lu_factor(M, overwrite_a=True, check_finite=False)
+            lu = _getrf(M)
             self._lu, self._lu_key = lu, (key if mobility is None else None)
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
-            increment = scipy.linalg.lu_solve(lu, slip, check_finite=False)
+            increment = _getrs(lu, slip)
             force += increment
             # the increment is a source on the box only: spread, differenced and added there
             du, dv = markers.spread_patch(increment.reshape(-1, 2), scale)

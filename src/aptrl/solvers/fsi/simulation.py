@@ -240,6 +240,7 @@ class FinRaySimulation:
         self.config = c = config or FinRayConfig()
         self.grid = c.grid()
         # the envelope is checked here, with the sub-steps this simulation may take
+        self._bounds: dict[tuple[float, float], float] = {}
         self.fluid = FluidSolver(self.grid, c.viscosity, c.dt,
                                  FlowBoundaries(velocity=(c.inflow_speed, 0.0)), c.density, check=False)
         self._check_envelope()
@@ -321,7 +322,10 @@ class FinRaySimulation:
         the viscous number of a step ``dt``: the explicit step's stable CFL falls from 0.58
         to 0 as ``nu dt / h^2`` rises to 1/8 (:func:`.fluid.stable_cfl`). The fin ray in water
         (``nu dt / h^2 = 3.5e-4``) keeps ``target``."""
-        return min(target, target * self.fluid.stable_cfl(dt) / stable_cfl(0.0))
+        key = (dt, target)
+        if key not in self._bounds:  # a handful of (sub-)step lengths per run
+            self._bounds[key] = min(target, target * self.fluid.stable_cfl(dt) / stable_cfl(0.0))
+        return self._bounds[key]
 
     def _substeps_needed(self, cfl: float) -> int:
         """Fewest equal sub-steps of ``dt`` whose CFL ``cfl / k`` is within the sub-step bound
