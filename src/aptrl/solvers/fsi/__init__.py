@@ -18,6 +18,6 @@ from .simulation import FinRayConfig, FinRaySimulation, FlowFields, StepResult
 
 #: Revision of the numerics: bumped whenever a change alters results beyond round-off, so
 #: that states cached from an earlier solver (e.g. FinRay-v0's periodic start) are rebuilt.
-REVISION = 3  # 2: sub-steps at high CFL; 3: far field growing by 30 % per cell (147 x 130)
+REVISION = 3  # 2: sub-steps at high CFL; 3: core to 2 L downstream, far field growing by 40 % (125 x 124)
 
 __all__ = ["REVISION", "FinRayConfig", "FinRaySimulation", "FlowFields", "SimulationDiverged", "StepResult"]

@@ -19,20 +19,23 @@ One numerical step (:meth:`FinRaySimulation.step`), from ``t`` to ``t + dt``:
 6. **diagnostics** - thrust ``T = sum ds F_x``, power ``P = sum ds F . V`` (``F`` the force
    per length the ray exerts on the fluid, per unit span; REFERENCE.md), blow-up checks.
 
-Defaults and where they come from ([paper], [derived] as in REFERENCE.md): L = 4 cm,
-v = 10 cm/s, nu = 1.084e-6 m^2/s (Re 3690), f = 2 Hz, dt = 0.5 ms (four cycles in 4000
-steps) [paper + derived]. Grid [our choice, like the paper's 112 x 97 stretched
-grid]: uniform cells of L/32 = 0.031 L (finer than the paper's finest 0.038 L) in a
-core box from 1 L upstream to 2.5 L downstream of the root and +-1.5 L across, which
-holds every shape the ray can take and the near wake; outside it the cells grow by
-at most 10 % per cell to a domain from 8 L upstream to 20 L downstream and +-12 L
-across (187 x 170 cells). Why so large: net thrust is a few % of the force scale
-P / v, so a blockage of 0.1 % in the forces is several % of thrust; geometric growth
-makes the far field nearly free (doubling the domain adds ~7 cells per side).
-Measured (first-cycle means, ``python benchmarks/fsi_sensitivity.py``): against the
-domain doubled again (16 L, 40 L, +-24 L) thrust changes by < 0.1 % and power by
-0.2 %; the former 11 L x 8 L domain was 2.8 % off; a 5 % instead of 10 % growth
-rate changes neither to 4 digits.
+Defaults and where they come from ([paper], [derived] as in the project's reference
+notes, docs/fsi.md): L = 4 cm, v = 10 cm/s, nu = 1.084e-6 m^2/s (Re 3690), f = 2 Hz,
+dt = 0.5 ms (four cycles in 4000 steps) [paper + derived]. Grid [our choice, like the
+paper's 112 x 97 stretched grid]: uniform cells of L/32 = 0.031 L (finer than the
+paper's finest 0.038 L) in a core box from 1 L upstream to 2 L downstream of the root
+and +-1.5 L across, which holds every shape the ray can take and a ray length of near
+wake; outside it the cells grow by at most 40 % per cell to a domain from 8 L upstream
+to 20 L downstream and +-12 L across (125 x 124 cells; solver revision 3, before it
+2.5 L and 10 % growth, 187 x 170 cells). Why so large a domain: net thrust is a few %
+of the force scale P / v, so a blockage of 0.1 % in the forces is several % of thrust;
+geometric growth makes the far field nearly free (doubling the domain adds a few cells
+per side). Measured on revision 2's grid (first-cycle means, ``python
+benchmarks/fsi_sensitivity.py``): against the domain doubled again (16 L, 40 L, +-24 L)
+thrust changes by < 0.1 % and power by 0.2 %; the former 11 L x 8 L domain was 2.8 %
+off; a 5 % instead of 10 % growth rate changes neither to 4 digits. Revision 3's
+coarser far field moves first-cycle thrust by -0.00 % and power by +0.07 %
+(``stretch_ratio``).
 
 Accuracy (tests/fsi/test_simulation.py, slow): mean power into the fluid equals the
 actuator's within 1 % per cycle; first-cycle mean power 0.156 / 0.168 / 0.178 W/m at
@@ -95,23 +98,26 @@ class FinRayConfig:
     """Domain extent downstream of the mean root position, in L."""
     half_height: float = 12.0
     """Domain half height around the mean root position, in L."""
-    core: tuple[float, float, float] = (1.0, 2.5, 1.5)
+    core: tuple[float, float, float] = (1.0, 2.0, 1.5)
     """Uniform core box (upstream, downstream, half height) around the mean root, in L:
-    it must hold every shape the ray can take plus 3 cells, and the near wake. The root
+    it must hold every shape the ray can take plus 3 cells, and the near wake (the tip
+    stays within ~1 L downstream of the root, so 2 L keeps a ray length of wake on the
+    uniform cells; 2.5 L before solver revision 3, see ``stretch_ratio``). The root
     stays within |y| <= 0.25 L, so no shape leaves |y| <= 1.25 L; a root offset of
     epsilon turns the tip by about epsilon L / d (0.93 rad at epsilon = 0.007, the
     paper's largest sinusoid) on top of the pitch, so the tip stays downstream of
     x = -0.75 L up to epsilon ~ 0.015. (Measured: with the core +-1 L a random policy
     of the paper's action bound drove the tip beyond |y| = 0.9 L within 52 control
     steps.)"""
-    stretch_ratio: float = 1.3
+    stretch_ratio: float = 1.4
     """Largest growth factor of cells outside the core; 1 gives a uniform grid over the
-    whole domain. Measured against 1.1 (the default before solver revision 3, 187 x 170
-    cells; ``python benchmarks/fsi_step.py``): 1.3 (147 x 130 cells, 40 % fewer) changes
-    first-cycle thrust by +0.04 % and power by +0.03 %, and the four-cycle totals of the
-    unactuated ray and the two best sinusoids by -1.4 to -0.05 % (thrust) and -0.6 to
-    -0.01 % (power); 1.05 and 1.1 agree to 4 digits. The far field carries a smooth,
-    nearly potential flow, and the wake has decayed by the time it leaves the core."""
+    whole domain. The default grid of solver revision 3 (125 x 124 cells, this ratio and
+    the core to 2 L downstream) against revision 2's (1.1 and 2.5 L, 187 x 170 cells,
+    ``python benchmarks/fsi_step.py``): first-cycle thrust -0.00 %, power +0.07 %;
+    four-cycle totals of the unactuated ray and the two best sinusoids -0.6 / -1.4 /
+    -0.1 % in thrust and -0.3 / -0.5 / -0.1 % in power. Growth 1.05 and 1.1 agree to 4
+    digits; the far field carries a smooth, nearly potential flow, and the wake has
+    decayed by the time it leaves the core."""
     ray: BilaminarRayParams = field(default_factory=BilaminarRayParams)
     """Dimensions and materials of the bilaminar ray."""
     n_elements: int = 40
