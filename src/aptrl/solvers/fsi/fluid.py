@@ -583,11 +583,11 @@ class FluidSolver:
         """Largest advective CFL at which a step of ``dt`` is stable (:func:`stable_cfl`)."""
         return stable_cfl(self.viscous_number(dt))
 
-    def largest_stable_dt(self) -> float:
-        """The largest dt at which the current flow's CFL stays within :meth:`stable_cfl`
-        (both grow with dt; bisection). Flow round a body is faster than the free stream, so
-        a run needs a margin below it."""
-        rate = self.cfl(1.0)
+    def largest_stable_dt(self, speedup: float = 1.0) -> float:
+        """The largest dt at which the current flow's CFL, times ``speedup``, stays within
+        :meth:`stable_cfl` (both grow with dt; bisection). Flow round a body is faster than
+        the free stream (2.4x at the cylinder of the validation), so a run needs a margin."""
+        rate = self.cfl(1.0) * float(speedup)
         lo, hi = 0.0, MAX_VISCOUS_NUMBER / self.viscous_number(1.0)
         for _ in range(60):
             mid = 0.5 * (lo + hi)
@@ -615,7 +615,8 @@ class FluidSolver:
             raise ValueError(
                 f"advective CFL {cfl:.4g} of the initial flow exceeds {limit:.4g}, the largest "
                 f"stable CFL of explicit AB2 at viscous number {d:.4g} {where}: lower dt to below "
-                f"{self.largest_stable_dt():.4g}, with a margin for the faster flow round a body")
+                f"{self.largest_stable_dt():.4g} for the initial flow, or {self.largest_stable_dt(2.5):.4g} "
+                "for a flow 2.5x as fast round a body")
 
     # -- diagnostics --------------------------------------------------------------------------
     def cfl(self, dt: float | None = None) -> float:
