@@ -290,7 +290,8 @@ def grid_study() -> dict:
         order = float("nan")
         if ratio > 0:
             lo, hi = 0.05, 8.0
-            g = lambda p: (1 - 1.5 ** -p) / (1.5 ** -p - 2.0 ** -p) - ratio  # noqa: E731
+            def g(p: float, ratio: float = ratio) -> float:
+                return (1 - 1.5 ** -p) / (1.5 ** -p - 2.0 ** -p) - ratio
             if g(lo) * g(hi) < 0:
                 for _ in range(100):
                     mid = 0.5 * (lo + hi)

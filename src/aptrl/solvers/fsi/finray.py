@@ -653,6 +653,8 @@ class BilaminarRay:
         self._gamma = 0.5 + self._alpha_f - self._alpha_m
         self._beta_n = 0.25 * (self._gamma + 0.5) ** 2
         # Start as the straight ray at rest on a fixed root, so a new instance is usable at once.
+        #: (dt, root, offset, step_count, angles, d angles / d load, load) of the last mobility()
+        self._linearisation: tuple | None = None
         self.reset(RootState.at_rest())
 
     # -- state -----------------------------------------------------------------------
@@ -767,7 +769,7 @@ class BilaminarRay:
         coupling, angles_per_load = _mobility_matrix(theta, omega, c_v, self.element_length, self.weights, tangent)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
-        self._linearisation = (dt, root, offset, self.step_count, theta, angles_per_load,
+        self._linearisation = (dt, root, offset, int(self.step_count), theta, angles_per_load,
                                np.array(load_ref, dtype=float))
         _, velocities, _ = self._kinematics(theta, omega, np.zeros_like(theta), root)
         u_free = velocities - (coupling @ np.asarray(load_ref, dtype=float).ravel()).reshape(-1, 2)
@@ -976,7 +978,7 @@ class BilaminarRay:
 
     def _store(self, theta, omega, acc, aux, root, offset, time, step_count) -> None:
         """Post-condition: state and the node kinematics derived from it are current."""
-        self._linearisation: tuple | None = None  # mobility() about a former state is no guess
+        self._linearisation = None  # mobility() about a former state is no guess
         self.angles, self.angular_velocities, self._acc, self._aux = theta, omega, acc, aux
         self._root, self._offset = root, float(offset)
         self.epsilon = self._offset / self.params.length

@@ -75,7 +75,7 @@ import numba
 import numpy as np
 
 from .grid import Grid
-from .poisson import PoissonSolver
+from .poisson import PoissonSolver, Side
 
 #: ghost layers around every velocity array (the upwind-biased stencil reaches two)
 G = 2
@@ -109,10 +109,10 @@ class FlowBoundaries:
         if tuple(self.y) not in {("velocity", "velocity"), ("periodic", "periodic")}:
             raise ValueError(f"unsupported y sides {self.y}")
 
-    def pressure_sides(self, axis: int) -> tuple[str, str]:
+    def pressure_sides(self, axis: int) -> tuple[Side, Side]:
         kinds = self.x if axis == 0 else self.y
-        return tuple({"velocity": "neumann", "outlet": "dirichlet",
-                      "periodic": "periodic"}[k] for k in kinds)
+        side: dict[str, Side] = {"velocity": "neumann", "outlet": "dirichlet", "periodic": "periodic"}
+        return side[kinds[0]], side[kinds[1]]
 
 
 # -- stability envelope ---------------------------------------------------------------------------

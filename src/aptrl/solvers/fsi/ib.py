@@ -491,7 +491,7 @@ class StrongCoupling:
         self._reference_points: np.ndarray | None = None
         self._fluid_matrix: np.ndarray | None = None
         self.assemblies = 0  # how often A was (re)built, for cost accounting
-        self._lu: tuple | None = None
+        self._lu: tuple[np.ndarray, np.ndarray] | None = None
         self._lu_key: tuple | None = None
 
     @property
@@ -506,10 +506,13 @@ class StrongCoupling:
         dx, _ = markers.grid.core_spacing
         if (ref is None or ref.shape != markers.points.shape
                 or np.max(np.abs(markers.points - ref)) > self.refresh_distance * dx):
-            self._fluid_matrix = (exact_fluid_matrix(self.fluid, markers, 1.0) if self.exact
-                                  else self._green.fluid_matrix(markers, 1.0))
+            if self._green is None:
+                self._fluid_matrix = exact_fluid_matrix(self.fluid, markers, 1.0)
+            else:
+                self._fluid_matrix = self._green.fluid_matrix(markers, 1.0)
             self._reference_points = markers.points.copy()
             self.assemblies += 1
+        assert self._fluid_matrix is not None  # assembled above on the first call
         return (self.fluid.dt if dt is None else dt) * self._fluid_matrix
 
     def solve(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
@@ -553,7 +556,7 @@ class StrongCoupling:
         fluid_matrix = self.fluid_matrix(markers, dt)
         # a prescribed motion (C = 0) with an unchanged A and dt has the same M as the last step
         key = (self.assemblies, dt)
-        if mobility is None and self._lu_key == key:
+        if mobility is None and self._lu_key == key and self._lu is not None:
             lu = self._lu
         else:
             M = fluid_matrix + C

@@ -114,7 +114,7 @@ class _Diagonalisation1D:
         width = np.diff(faces)
         n = width.size
         if method == "auto" and _has_transform(faces, sides):
-            fwd, bwd, kind, k0 = _TRANSFORMS[tuple(sides)]
+            fwd, bwd, kind, k0 = _TRANSFORMS[(sides[0], sides[1])]
             k = np.arange(n)
             lam = -4.0 / width[0] ** 2 * np.sin(np.pi * (k + k0) / (2 * n)) ** 2
             return cls(lam, transform=(fwd, bwd, kind))
@@ -128,11 +128,25 @@ class _Diagonalisation1D:
         backward = np.ascontiguousarray(Q / w_half[:, None])
         return cls(lam, forward_matrix=forward, backward_matrix=backward)
 
+    @property
+    def F(self) -> np.ndarray:
+        """The dense forward matrix (only for a direction without a transform)."""
+        if self.forward_matrix is None:
+            raise RuntimeError("this direction is diagonalised by a transform, not a dense matrix")
+        return self.forward_matrix
+
+    @property
+    def B(self) -> np.ndarray:
+        """The dense backward matrix (only for a direction without a transform)."""
+        if self.backward_matrix is None:
+            raise RuntimeError("this direction is diagonalised by a transform, not a dense matrix")
+        return self.backward_matrix
+
     def forward(self, a: np.ndarray, axis: int) -> np.ndarray:
         if self.transform is not None:
             fwd, _, kind = self.transform
             return fwd(a, type=kind, axis=axis, norm="ortho", workers=1)
-        return _apply(self.forward_matrix, a, axis)
+        return _apply(self.F, a, axis)
 
     def forward_sparse(self, a: np.ndarray, axis: int) -> np.ndarray:
         """:meth:`forward`, skipping the lines of ``a`` along ``axis`` that are all zero.
@@ -147,7 +161,7 @@ class _Diagonalisation1D:
         support = np.flatnonzero(np.any(nonzero, axis=other))
         if 2 * support.size > a.shape[axis]:
             return self.forward(a, axis)
-        M = self.forward_matrix[:, support]
+        M = self.F[:, support]
         if a.ndim != 2:
             return M @ a[..., support, :] if axis == -2 else a[..., support] @ M.T
         # one field: the lines across are zero outside the source's band too
@@ -163,7 +177,7 @@ class _Diagonalisation1D:
         if self.transform is not None:
             _, bwd, kind = self.transform
             return bwd(a, type=kind, axis=axis, norm="ortho", workers=1)
-        return _apply(self.backward_matrix, a, axis)
+        return _apply(self.B, a, axis)
 
     def backward_part(self, a: np.ndarray, axis: int, part: slice) -> np.ndarray:
         """``backward(a, axis)`` restricted to the entries ``part`` along ``axis``: with dense
@@ -171,7 +185,7 @@ class _Diagonalisation1D:
         if self.transform is not None:
             whole = self.backward(a, axis)
             return whole[..., part, :] if axis == -2 else whole[..., part]
-        return _apply(self.backward_matrix[part], a, axis)
+        return _apply(self.B[part], a, axis)
 
 
 def _apply(M: np.ndarray, a: np.ndarray, axis: int) -> np.ndarray:
@@ -277,7 +291,8 @@ class PoissonSolver:
         if method not in ("auto", "dense", "lines"):
             raise ValueError(f"method must be 'auto', 'dense' or 'lines', not {method!r}")
         self.grid = grid
-        self.x_sides, self.y_sides = tuple(x_sides), tuple(y_sides)
+        self.x_sides: tuple[Side, Side] = (x_sides[0], x_sides[1])
+        self.y_sides: tuple[Side, Side] = (y_sides[0], y_sides[1])
         faces, sides = (grid.xf, grid.yf), (self.x_sides, self.y_sides)
         fast = [method == "auto" and _has_transform(f, s) for f, s in zip(faces, sides, strict=True)]
         # line direction: a non-periodic one without a fast transform (the larger one if both
@@ -333,7 +348,7 @@ class PoissonSolver:
                 full[xs, ys] = rhs
                 return self.solve_spectral(full)
             hat = np.zeros(self.grid.shape)
-            F = self._spectral.forward_matrix
+            F = self._spectral.F
             if self._spectral_axis == -1:
                 hat[xs] = rhs @ F[:, ys].T
             else:
