@@ -11,8 +11,10 @@ mean thrust and fluid power of every cycle and of the episode, the episode effic
 (sum thrust * v / sum power), and their differences from the default setup:
 
 * ``big_domain``: the domain doubled, 56 L x 48 L instead of 28 L x 24 L (walls and outlet;
-  target < 2 % on mean thrust); ``small_domain``: the former default, 11 L x 8 L with 5 %
-  stretching; ``stretch_1.05``: the default domain with 5 % instead of 10 % cell growth;
+  target < 2 % on mean thrust); ``small_domain``: an earlier default, 11 L x 8 L with 5 %
+  stretching; ``revision_2``: the default grid of solver revision 2 (core to 2.5 L downstream,
+  10 % growth, 187 x 170 cells, against revision 3's 2 L and 40 %, 125 x 124);
+  ``stretch_1.05``: the default domain with 5 % cell growth;
 * ``coarse`` / ``fine``: 24 and 48 cells per L instead of 32 (with 30 / 60 ray elements);
 * ``half_dt``: dt = 0.25 ms instead of 0.5 ms.
 
@@ -52,6 +54,7 @@ CASES = {
     "big_domain": dataclasses.replace(BASE, upstream=16.0, downstream=40.0, half_height=24.0),
     "small_domain": dataclasses.replace(BASE, upstream=3.0, downstream=8.0, half_height=4.0,
                                         stretch_ratio=1.05),
+    "revision_2": dataclasses.replace(BASE, core=(1.0, 2.5, 1.5), stretch_ratio=1.1),
     "stretch_1.05": dataclasses.replace(BASE, stretch_ratio=1.05),
     "coarse": dataclasses.replace(BASE, cells_per_length=24, n_elements=30),
     "fine": dataclasses.replace(BASE, cells_per_length=48, n_elements=60),

@@ -214,3 +214,36 @@ def test_a_viscous_step_is_split_and_a_hopeless_one_refused_up_front():
 def test_the_fin_ray_in_water_is_deep_inside_the_envelope():
     sim = FinRaySimulation(COARSE)
     assert sim.fluid.viscous_number() < 1e-3 and sim.fluid.cfl() < 0.1 * sim.fluid.stable_cfl()
+
+
+# -- accuracy against solver revision 2 (issue 12) ------------------------------------------------
+# Revision 3 made a step cheaper, partly with a coarser far field (125 x 124 cells instead of
+# 187 x 170, the same L/32 at the ray). Its results must stay those of revision 2 (commit
+# 80ebbe2, measured there): first-cycle means within 1 %, the four-cycle totals of the
+# unactuated ray and of the baseline's two best sinusoids within 5 % (thrust) and 3 % (power).
+REVISION_2_FIRST_CYCLE = (0.028643960300942736, 0.16831859251293044)  # thrust N/m, power W/m
+REVISION_2_FOUR_CYCLES = {  # (epsilon0, phi deg): (sum C_T, sum C_P) of the FinRay-v0 episode
+    (0.0, 0.0): (188.6235107686464, 1049.4545107688414),
+    (0.003, 270.0): (418.5032105564576, 3972.3810473470494),
+    (0.0014, 45.0): (69.1193481360776, 326.8539596082869),
+}
+
+
+def test_first_cycle_thrust_and_power_within_1_percent_of_revision_2():
+    """Measured: thrust -0.00 %, power +0.07 %."""
+    thrust, power, _ = _cycle_means(FinRayConfig(), 1, sinusoid)[0]
+    assert thrust == pytest.approx(REVISION_2_FIRST_CYCLE[0], rel=0.01)
+    assert power == pytest.approx(REVISION_2_FIRST_CYCLE[1], rel=0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(REVISION_2_FOUR_CYCLES))
+def test_four_cycle_totals_within_bands_of_revision_2(case):
+    """Measured: thrust -0.58 / -1.39 / -0.12 %, power -0.31 / -0.50 / -0.10 %."""
+    from aptrl.baselines.sinusoid import Case, run_case
+
+    result = run_case(Case(*case), {})
+    assert not result["failed"]
+    thrust, power = REVISION_2_FOUR_CYCLES[case]
+    assert result["total_thrust"] == pytest.approx(thrust, rel=0.05)
+    assert result["total_power"] == pytest.approx(power, rel=0.03)

@@ -19,10 +19,10 @@ One numerical step (:meth:`FinRaySimulation.step`), from ``t`` to ``t + dt``:
 6. **diagnostics** - thrust ``T = sum ds F_x``, power ``P = sum ds F . V`` (``F`` the force
    per length the ray exerts on the fluid, per unit span; REFERENCE.md), blow-up checks.
 
-Defaults and where they come from ([paper], [derived] as in the project's reference
-notes, docs/fsi.md): L = 4 cm, v = 10 cm/s, nu = 1.084e-6 m^2/s (Re 3690), f = 2 Hz,
-dt = 0.5 ms (four cycles in 4000 steps) [paper + derived]. Grid [our choice, like the
-paper's 112 x 97 stretched grid]: uniform cells of L/32 = 0.031 L (finer than the
+Defaults and where they come from ([paper], [derived] as in REFERENCE.md): L = 4 cm,
+v = 10 cm/s, nu = 1.084e-6 m^2/s (Re 3690), f = 2 Hz, dt = 0.5 ms (four cycles in 4000
+steps) [paper + derived]. Grid [our choice, like the paper's 112 x 97 stretched
+grid; docs/fsi.md]: uniform cells of L/32 = 0.031 L (finer than the
 paper's finest 0.038 L) in a core box from 1 L upstream to 2 L downstream of the root
 and +-1.5 L across, which holds every shape the ray can take and a ray length of near
 wake; outside it the cells grow by at most 40 % per cell to a domain from 8 L upstream
@@ -53,13 +53,20 @@ Sub-steps: the advection is explicit, so when the flow speeds up (large root off
 whip the tip) a numerical step is split into equal sub-steps that keep the CFL number
 below ``substep_cfl`` (:class:`FinRayConfig`); the caller still sees one step of ``dt``.
 
-Cost (``benchmarks/fsi_step.py``, one core of this 2-core machine): one full forward and
-one full backward transform of the pressure solver per step (the coupling works on the
-ray's box until its force is final, :mod:`.ib`), plus the momentum kernel, one
-lattice-Green assembly and two structure Newton solves: 4.19 ms per step = 3.4 pressure
-solves of 1.24 ms, 16.4 s per 4000-step episode without sub-steps. The stretched-grid pressure solve is dense BLAS work:
-run one simulation per process with ``OPENBLAS_NUM_THREADS=1`` (as the training
-backends set), since multi-threaded BLAS on shared cores was measured 10x slower.
+Sub-steps are also taken when the viscous number ``nu dt / h^2`` of a step is too large for
+the explicit step (a slower or smaller swimmer; the fin ray in water is at 3.5e-4), and a
+setup that no allowed splitting makes stable is refused before the run (:mod:`.fluid`,
+"Stability envelope").
+
+Cost (``python benchmarks/fsi_step.py``, one core; docs/fsi.md): one full forward and one
+full backward transform of the pressure solver per step (the coupling works on the ray's
+box until its force is final, :mod:`.ib`), plus the momentum kernel, one lattice-Green
+assembly and two structure Newton solves: 1.41 ms per step on the 125 x 124 default grid
+(revision 3) against 2.53 ms for revision 2's solver and grid in the same run, a 4000-step
+FinRay-v0 episode in 5.6 s of CPU (measured at load ~5 on 2 cores). The stretched-grid
+pressure solve is dense BLAS work: run one simulation per process with
+``OPENBLAS_NUM_THREADS=1`` (as the training backends set), since multi-threaded BLAS on
+shared cores was measured 3-10x slower.
 """
 
 from __future__ import annotations
