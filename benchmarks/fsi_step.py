@@ -325,8 +325,10 @@ def main() -> None:
     print(json.dumps(result["step"], indent=1), flush=True)
     if args.reference:
         result["reference_step"] = reference_loop(args.reference, args.steps)
-        if result["reference_step"]:
-            result["speedup_per_step"] = result["reference_step"]["step_cpu_ms"] / result["step"]["step_cpu_ms"]
+        if result["reference_step"]:  # median and fastest 50-step block: a shared machine disturbs blocks
+            ref = result["reference_step"]
+            result["speedup_per_step"] = ref["step_cpu_ms"] / result["step"]["step_cpu_ms"]
+            result["speedup_per_step_min"] = ref["step_cpu_ms_min"] / result["step"]["step_cpu_ms_min"]
         print(json.dumps(result["reference_step"]), flush=True)
     result["episodes"] = [episode(CASES[name]) | {"case": name} for name in ("unactuated", "best_thrust")]
     for e in result["episodes"]:

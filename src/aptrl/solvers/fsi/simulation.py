@@ -61,9 +61,9 @@ setup that no allowed splitting makes stable is refused before the run (:mod:`.f
 Cost (``python benchmarks/fsi_step.py``, one core; docs/fsi.md): one full forward and one
 full backward transform of the pressure solver per step (the coupling works on the ray's
 box until its force is final, :mod:`.ib`), plus the momentum kernel, one lattice-Green
-assembly and two structure Newton solves: 1.41 ms per step on the 125 x 124 default grid
-(revision 3) against 2.53 ms for revision 2's solver and grid in the same run, a 4000-step
-FinRay-v0 episode in 5.6 s of CPU (measured at load ~5 on 2 cores). The stretched-grid
+assembly and two structure Newton solves: 1.29 ms per step on the 125 x 124 default grid
+(revision 3) against 2.29 ms for revision 2's solver and grid in the same run, a 4000-step
+FinRay-v0 episode in 5.3-5.9 s of CPU (measured at load 3-5 on 2 cores). The stretched-grid
 pressure solve is dense BLAS work: run one simulation per process with
 ``OPENBLAS_NUM_THREADS=1`` (as the training backends set), since multi-threaded BLAS on
 shared cores was measured 3-10x slower.
