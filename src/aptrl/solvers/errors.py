@@ -24,14 +24,16 @@ class SimulationDiverged(RuntimeError):
         value: the offending value (``nan`` when not a number).
         bound: the bound it violated (``nan`` when not applicable).
         rows: the affected rows of a batched solver (empty otherwise).
+        detail: the likely cause, where the solver could diagnose one ('' otherwise).
     """
 
     def __init__(self, step: int | None, quantity: str, value: float = float("nan"),
-                 bound: float = float("nan"), rows: Sequence[int] | np.ndarray = (), hint: str = "") -> None:
+                 bound: float = float("nan"), rows: Sequence[int] | np.ndarray = (), detail: str = "") -> None:
         where = f" at step {step}" if step is not None else ""
         message = f"simulation diverged{where}: {quantity} = {value:.4g} (bound {bound:.4g})"
         self.rows = np.asarray(rows, dtype=int)
         if self.rows.size:
             message += f" in batch row(s) {self.rows.tolist()}"
-        super().__init__(message + (f"; {hint}" if hint else ""))
+        super().__init__(message + (f"; likely cause: {detail}" if detail else ""))
         self.step, self.quantity, self.value, self.bound = step, quantity, value, bound
+        self.detail = detail

@@ -423,7 +423,7 @@ class KSSolver:
         bad = ~np.isfinite(u_next).all(axis=1)
         if bad.any():
             raise SimulationDiverged(None, "nan", rows=np.flatnonzero(bad),
-                                     hint="dt is probably outside the RK4 stability limit of the grid")
+                                     detail="dt is probably outside the RK4 stability limit of the grid")
         if single:
             return ControlStep(u_next[0], float(dissipation[0]), float(power[0]))
         return ControlStep(u_next, dissipation, power)

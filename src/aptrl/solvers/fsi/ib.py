@@ -85,22 +85,36 @@ it allows is ``alpha |F|``: ~1e-7 m/s for the ray's loads in a developed flow,
 from __future__ import annotations
 
 import functools
+import weakref
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 import scipy.linalg
 
-from .fluid import FluidSolver, G
+from .fluid import FluidSolver, G, _courant_rate, _divergence
 from .grid import Grid
 
 
 class CouplingNotConverged(RuntimeError):
-    """The strongly coupled force did not reach the slip tolerance."""
+    """The strongly coupled force did not reach the slip tolerance.
 
-    def __init__(self, residual: float, iterations: int) -> None:
-        super().__init__(f"slip residual {residual:.3g} m/s after {iterations} corrections")
+    Attributes:
+        residual: the last constraint residual (velocity, in the run's units).
+        iterations: corrections made.
+        reference_speed: the speed the residual is compared with in the message (the
+            boundary velocity, else the fastest predicted flow).
+        cause: the likely cause, as diagnosed by :meth:`StrongCoupling.solve`.
+    """
+
+    def __init__(self, residual: float, iterations: int, reference_speed: float = float("nan"),
+                 cause: str = "") -> None:
+        relative = (f" = {residual / reference_speed:.3g} x the reference speed {reference_speed:.3g}"
+                    if reference_speed > 0 else "")
+        super().__init__(f"slip residual {residual:.3g}{relative} (velocity in this run's units) after "
+                         f"{iterations} corrections" + (f"; likely cause: {cause}" if cause else ""))
         self.residual, self.iterations = residual, iterations
+        self.reference_speed, self.cause = reference_speed, cause
 
 
 @numba.vectorize(["float64(float64)"], cache=True)
@@ -132,14 +146,33 @@ def _stencils(a, b, first, kernel):
                     kernel[k, c, axis, node] = roma_kernel(start + node - position)
 
 
-def _cells_from_first_face(x: np.ndarray, faces: np.ndarray, h: float) -> np.ndarray:
+def _kernel_fits_axis(faces: np.ndarray, h: float) -> np.ndarray:
+    """``fits[c]``: the 7 cells from ``c - 3`` to ``c + 3`` exist and have width ``h``."""
+    uniform = np.abs(np.diff(faces) - h) <= 1e-9 * h
+    fits = np.zeros(uniform.size, dtype=bool)
+    for c in range(3, uniform.size - 3):
+        fits[c] = bool(uniform[c - 3:c + 4].all())
+    return fits
+
+
+_FITS: weakref.WeakKeyDictionary[Grid, tuple[np.ndarray, np.ndarray]] = weakref.WeakKeyDictionary()
+
+
+def _kernel_fits(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_kernel_fits_axis` in x and y, computed once per grid (the markers are built
+    every step)."""
+    if grid not in _FITS:
+        hx, hy = grid.core_spacing
+        _FITS[grid] = _kernel_fits_axis(grid.xf, hx), _kernel_fits_axis(grid.yf, hy)
+    return _FITS[grid]
+
+
+def _cells_from_first_face(x: np.ndarray, faces: np.ndarray, h: float, fits: np.ndarray) -> np.ndarray:
     """Position of ``x`` in cells from the first face, where the kernel sees uniform
-    cells of size ``h``: within 3 cells of every point the spacing must be ``h``."""
+    cells of size ``h``: within 3 cells of every point the spacing must be ``h``
+    (``fits``, from :func:`_kernel_fits`)."""
     cell = np.searchsorted(faces, x, side="right") - 1
-    window = cell[:, None] + np.arange(-3, 4)[None, :]
-    widths = np.diff(faces)
-    if (window.min() < 0 or window.max() >= widths.size
-            or np.max(np.abs(widths[window] - h)) > 1e-9 * h):
+    if cell.min() < 0 or cell.max() >= fits.size or not fits[cell].all():
         raise ValueError("immersed points must lie at least 3 uniform cells inside the "
                          "domain (the uniform core of a stretched grid)")
     return cell + (x - faces[cell]) / h
@@ -228,8 +261,9 @@ class Markers:
         n = points.shape[0]
         if not np.all(np.isfinite(points)):
             raise ValueError("immersed points must be finite")
-        a = _cells_from_first_face(points[:, 0], grid.xf, grid.core_spacing[0])
-        b = _cells_from_first_face(points[:, 1], grid.yf, grid.core_spacing[1])
+        fits_x, fits_y = _kernel_fits(grid)
+        a = _cells_from_first_face(points[:, 0], grid.xf, grid.core_spacing[0], fits_x)
+        b = _cells_from_first_face(points[:, 1], grid.yf, grid.core_spacing[1], fits_y)
         first = np.empty((n, 2, 2), dtype=np.int64)
         kernel = np.empty((n, 2, 2, 3))
         _stencils(a, b, first, kernel)
@@ -249,10 +283,31 @@ class Markers:
     def box(self) -> tuple[slice, slice]:
         """The cells whose potential ``J G phi`` reads: the stencils plus one cell across
         the faces whose gradient they take."""
-        fu, fv = self.first[:, 0], self.first[:, 1]
-        xs = slice(int(min(fu[:, 0].min() - 1, fv[:, 0].min())), int(max(fu[:, 0].max(), fv[:, 0].max())) + 3)
-        ys = slice(int(min(fu[:, 1].min(), fv[:, 1].min() - 1)), int(max(fu[:, 1].max(), fv[:, 1].max())) + 3)
+        (lo_u, lo_v), (hi_u, hi_v) = self.first.min(axis=0).tolist(), self.first.max(axis=0).tolist()
+        xs = slice(min(lo_u[0] - 1, lo_v[0]), max(hi_u[0], hi_v[0]) + 3)
+        ys = slice(min(lo_u[1], lo_v[1] - 1), max(hi_u[1], hi_v[1]) + 3)
         return xs, ys
+
+    @functools.cached_property
+    def patch(self) -> tuple[tuple[slice, slice], tuple[slice, slice], np.ndarray]:
+        """Where a force on the points lands: the slices of the ghosted ``u`` and ``v``
+        arrays whose divergence is :attr:`box` (every node the stencils touch is inside),
+        and the stencils' first indices relative to them (for :meth:`spread_patch`)."""
+        xs, ys = self.box
+        u_slices = slice(xs.start, xs.stop + 1 + 2 * G), slice(ys.start, ys.stop + 2 * G)
+        v_slices = slice(xs.start, xs.stop + 2 * G), slice(ys.start, ys.stop + 1 + 2 * G)
+        return u_slices, v_slices, self.first - np.array([xs.start, ys.start])[None, None, :]
+
+    def spread_patch(self, force: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+        """``factor S F`` on the :attr:`patch` only (the field is zero outside it): the
+        coupling's corrections cost the box, not the grid."""
+        (ux, uy), (vx, vy), first = self.patch
+        u = np.zeros((ux.stop - ux.start, uy.stop - uy.start))
+        v = np.zeros((vx.stop - vx.start, vy.stop - vy.start))
+        dx, dy = self.grid.core_spacing
+        scale = self.weights * (factor / (dx * dy))
+        _scatter(np.ascontiguousarray(force, dtype=float), scale, first, self.kernel, u, v)
+        return u, v
 
     def interpolate_projected(self, u: np.ndarray, v: np.ndarray, phi_box: np.ndarray,
                               inv_cx: np.ndarray, inv_cy: np.ndarray) -> np.ndarray:
@@ -303,25 +358,28 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
     """
     n = first.shape[0]
     A = np.empty((2 * n, 2 * n))
-    px = np.empty(5)
-    py = np.empty(5)
     for k in range(n):
         for c in range(2):
+            kx0, kx1, kx2 = kernel[k, c, 0, 0], kernel[k, c, 0, 1], kernel[k, c, 0, 2]
+            ky0, ky1, ky2 = kernel[k, c, 1, 0], kernel[k, c, 1, 1], kernel[k, c, 1, 2]
             for l in range(n):
                 for d in range(2):
-                    px[:] = 0.0
-                    py[:] = 0.0
-                    for a in range(3):
-                        for a2 in range(3):
-                            px[a - a2 + 2] += kernel[k, c, 0, a] * kernel[l, d, 0, a2]
-                            py[a - a2 + 2] += kernel[k, c, 1, a] * kernel[l, d, 1, a2]
+                    # correlations p[a - a2 + 2] = sum k[a] l[a2], summed in the order of
+                    # the loops over a, a2 (kept in registers)
+                    lx0, lx1, lx2 = kernel[l, d, 0, 0], kernel[l, d, 0, 1], kernel[l, d, 0, 2]
+                    ly0, ly1, ly2 = kernel[l, d, 1, 0], kernel[l, d, 1, 1], kernel[l, d, 1, 2]
+                    px = (kx0 * lx2, kx0 * lx1 + kx1 * lx2, kx0 * lx0 + kx1 * lx1 + kx2 * lx2,
+                          kx1 * lx0 + kx2 * lx1, kx2 * lx0)
+                    py = (ky0 * ly2, ky0 * ly1 + ky1 * ly2, ky0 * ly0 + ky1 * ly1 + ky2 * ly2,
+                          ky1 * ly0 + ky2 * ly1, ky2 * ly0)
                     si = first[k, c, 0] - first[l, d, 0] + centre[0] - 2
                     sj = first[k, c, 1] - first[l, d, 1] + centre[1] - 2
+                    R = responses[c, d]
                     total = 0.0
                     for p in range(5):
                         row = 0.0
                         for q in range(5):
-                            row += py[q] * responses[c, d, si + p, sj + q]
+                            row += py[q] * R[si + p, sj + q]
                         total += px[p] * row
                     A[2 * k + c, 2 * l + d] = scale * weights[l] * total
     return A
@@ -388,6 +446,22 @@ class CouplingResult:
     iterations: int
 
 
+def _getrf(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LU factors of ``M`` (overwritten), LAPACK directly: scipy's ``lu_factor`` wrapper costs
+    as much as the factorisation of the 82 x 82 coupling matrix."""
+    lu, piv, info = scipy.linalg.lapack.dgetrf(M, overwrite_a=True)
+    if info < 0:
+        raise ValueError(f"dgetrf: illegal argument {-info}")
+    return lu, piv  # info > 0 (exactly singular): the residual check reports the failure
+
+
+def _getrs(lu: tuple[np.ndarray, np.ndarray], b: np.ndarray) -> np.ndarray:
+    x, info = scipy.linalg.lapack.dgetrs(*lu, b)
+    if info != 0:
+        raise ValueError(f"dgetrs: illegal argument {-info}")
+    return x
+
+
 class StrongCoupling:
     """Lagrangian force that makes the projected velocity meet the body (module doc).
 
@@ -417,6 +491,8 @@ class StrongCoupling:
         self._reference_points: np.ndarray | None = None
         self._fluid_matrix: np.ndarray | None = None
         self.assemblies = 0  # how often A was (re)built, for cost accounting
+        self._lu: tuple[np.ndarray, np.ndarray] | None = None
+        self._lu_key: tuple | None = None
 
     @property
     def alpha(self) -> float:
@@ -430,10 +506,13 @@ class StrongCoupling:
         dx, _ = markers.grid.core_spacing
         if (ref is None or ref.shape != markers.points.shape
                 or np.max(np.abs(markers.points - ref)) > self.refresh_distance * dx):
-            self._fluid_matrix = (exact_fluid_matrix(self.fluid, markers, 1.0) if self.exact
-                                  else self._green.fluid_matrix(markers, 1.0))
+            if self._green is None:
+                self._fluid_matrix = exact_fluid_matrix(self.fluid, markers, 1.0)
+            else:
+                self._fluid_matrix = self._green.fluid_matrix(markers, 1.0)
             self._reference_points = markers.points.copy()
             self.assemblies += 1
+        assert self._fluid_matrix is not None  # assembled above on the first call
         return (self.fluid.dt if dt is None else dt) * self._fluid_matrix
 
     def solve(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
@@ -464,8 +543,9 @@ class StrongCoupling:
         if initial_force is not None:
             force = initial_force.ravel().astype(float)
             markers.spread_into(initial_force, scale, u, v)
-        phi_hat = poisson.solve_spectral(fluid.divergence(u, v))
+        phi_hat = poisson.solve_spectral(fluid.divergence(u, v), sparse=False)
         xs, ys = markers.box
+        u_patch, v_patch, _ = markers.patch
 
         def at_points() -> np.ndarray:  # J P (u* + dt/rho S F)
             return markers.interpolate_projected(u, v, poisson.synthesise_box(phi_hat, xs, ys),
@@ -473,17 +553,28 @@ class StrongCoupling:
 
         C = np.zeros((n2, n2)) if mobility is None else mobility
         alpha = self.alpha_per_dt * dt
-        lu = scipy.linalg.lu_factor(self.fluid_matrix(markers, dt) + C + alpha * np.eye(n2))
+        fluid_matrix = self.fluid_matrix(markers, dt)
+        # a prescribed motion (C = 0) with an unchanged A and dt has the same M as the last step
+        key = (self.assemblies, dt)
+        if mobility is None and self._lu_key == key and self._lu is not None:
+            lu = self._lu
+        else:
+            M = fluid_matrix + C
+            M.flat[::n2 + 1] += alpha
+            lu = _getrf(M)
+            self._lu, self._lu_key = lu, (key if mobility is None else None)
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
-            increment = scipy.linalg.lu_solve(lu, slip)
+            increment = _getrs(lu, slip)
             force += increment
-            du, dv = markers.spread(increment.reshape(-1, 2), scale)
-            # the increment is a source on the box only
-            phi_hat += poisson.solve_spectral(fluid.divergence_box(du, dv, xs, ys), (xs, ys))
-            u += du
-            v += dv
+            # the increment is a source on the box only: spread, differenced and added there
+            du, dv = markers.spread_patch(increment.reshape(-1, 2), scale)
+            div = np.empty((xs.stop - xs.start, ys.stop - ys.start))
+            _divergence(du, dv, fluid.inv_dx[xs], fluid.inv_dy[ys], div)
+            phi_hat += poisson.solve_spectral(div, (xs, ys))
+            u[u_patch] += du
+            v[v_patch] += dv
             body = target - C @ force
             slip = body - alpha * force - at_points()
             residual = float(np.max(np.abs(slip)))
@@ -493,5 +584,36 @@ class StrongCoupling:
                 return CouplingResult(u, v, phi, force.reshape(-1, 2), body.reshape(-1, 2),
                                       residual, iteration)
             if not np.isfinite(residual):
-                break
-        raise CouplingNotConverged(residual, self.max_iterations)
+                raise ValueError(f"the coupled force is not finite after {iteration + 1} corrections"
+                                 " (non-finite flow, body velocity or mobility)")
+        raise CouplingNotConverged(residual, self.max_iterations, *self._diagnose(u_star, v_star, markers, dt))
+
+    def _diagnose(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
+                  dt: float) -> tuple[float, str]:
+        """Reference speed and likely cause of a coupling that did not converge, in the order
+        they were met in practice: an unstable flow (the cylinder at Re 40, D/24, dt = h/6
+        blows up in 20 steps and the coupling fails on the blown-up flow), points closer
+        than the kernel resolves, and a poor preconditioner."""
+        fluid = self.fluid
+        reference = float(np.max(np.abs(fluid.bc.velocity)))
+        cfl = dt * _courant_rate(u_star, v_star, fluid.inv_dx, fluid.inv_dy)
+        if not np.isfinite(np.sum(u_star) + np.sum(v_star)):
+            cfl = float("inf")
+        if reference <= 0:
+            reference = cfl / dt * min(fluid.grid.core_spacing) if np.isfinite(cfl) else float("nan")
+        limit = fluid.stable_cfl(dt)
+        if not cfl <= limit:
+            return reference, (
+                f"the flow is unstable: the predicted flow's advective CFL {cfl:.3g} exceeds the largest "
+                f"stable {limit:.3g} at viscous number nu dt/h^2 = {fluid.viscous_number(dt):.3g} "
+                f"(dt = {dt:.4g}); lower dt (FluidSolver.largest_stable_dt, with a margin)")
+        h = float(np.sqrt(np.prod(fluid.grid.core_spacing)))
+        if markers.size > 1:
+            spacing = float(np.min(np.linalg.norm(np.diff(markers.points, axis=0), axis=1))) / h
+            if spacing < 0.6:
+                return reference, (f"neighbouring points {spacing:.2f} cells apart (keep >= 0.6) make the "
+                                   "coupling nearly singular")
+        return reference, ("the preconditioner is far from the exact operator (points near the domain "
+                           "boundary or the stretched cells, a stale matrix with refresh_distance > 0, a "
+                           f"mobility that changes much within a step) or max_iterations = {self.max_iterations} "
+                           "is too small")

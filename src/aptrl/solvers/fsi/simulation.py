@@ -22,17 +22,20 @@ One numerical step (:meth:`FinRaySimulation.step`), from ``t`` to ``t + dt``:
 Defaults and where they come from ([paper], [derived] as in docs/physics.md): L = 4 cm,
 v = 10 cm/s, nu = 1.084e-6 m^2/s (Re 3690), f = 2 Hz, dt = 0.5 ms (four cycles in 4000
 steps) [paper + derived]. Grid [our choice, like the paper's 112 x 97 stretched
-grid]: uniform cells of L/32 = 0.031 L (finer than the paper's finest 0.038 L) in a
-core box from 1 L upstream to 2.5 L downstream of the root and +-1.5 L across, which
-holds every shape the ray can take and the near wake; outside it the cells grow by
-at most 10 % per cell to a domain from 8 L upstream to 20 L downstream and +-12 L
-across (187 x 170 cells). Why so large: net thrust is a few % of the force scale
-P / v, so a blockage of 0.1 % in the forces is several % of thrust; geometric growth
-makes the far field nearly free (doubling the domain adds ~7 cells per side).
-Measured (first-cycle means, ``python benchmarks/fsi_sensitivity.py``): against the
-domain doubled again (16 L, 40 L, +-24 L) thrust changes by < 0.1 % and power by
-0.2 %; the former 11 L x 8 L domain was 2.8 % off; a 5 % instead of 10 % growth
-rate changes neither to 4 digits.
+grid; docs/fsi.md]: uniform cells of L/32 = 0.031 L (finer than the
+paper's finest 0.038 L) in a core box from 1 L upstream to 2 L downstream of the root
+and +-1.5 L across, which holds every shape the ray can take and a ray length of near
+wake; outside it the cells grow by at most 40 % per cell to a domain from 8 L upstream
+to 20 L downstream and +-12 L across (125 x 124 cells; solver revision 3, before it
+2.5 L and 10 % growth, 187 x 170 cells). Why so large a domain: net thrust is a few %
+of the force scale P / v, so a blockage of 0.1 % in the forces is several % of thrust;
+geometric growth makes the far field nearly free (doubling the domain adds a few cells
+per side). Measured on revision 2's grid (first-cycle means, ``python
+benchmarks/fsi_sensitivity.py``): against the domain doubled again (16 L, 40 L, +-24 L)
+thrust changes by < 0.1 % and power by 0.2 %; the former 11 L x 8 L domain was 2.8 %
+off; a 5 % instead of 10 % growth rate changes neither to 4 digits. Revision 3's
+coarser far field moves first-cycle thrust by -0.00 % and power by +0.07 %
+(``stretch_ratio``).
 
 Accuracy (tests/fsi/test_simulation.py, slow): mean power into the fluid equals the
 actuator's within 1 % per cycle; first-cycle mean power 0.156 / 0.168 / 0.178 W/m at
@@ -50,13 +53,20 @@ Sub-steps: the advection is explicit, so when the flow speeds up (large root off
 whip the tip) a numerical step is split into equal sub-steps that keep the CFL number
 below ``substep_cfl`` (:class:`FinRayConfig`); the caller still sees one step of ``dt``.
 
-Cost (``benchmarks/fsi_step.py``, one core of this 2-core machine): one full forward and
-one full backward transform of the pressure solver per step (the coupling works on the
-ray's box until its force is final, :mod:`.ib`), plus the momentum kernel, one
-lattice-Green assembly and two structure Newton solves: 4.19 ms per step = 3.4 pressure
-solves of 1.24 ms, 16.4 s per 4000-step episode without sub-steps. The stretched-grid pressure solve is dense BLAS work:
-run one simulation per process with ``OPENBLAS_NUM_THREADS=1`` (as the training
-backends set), since multi-threaded BLAS on shared cores was measured 10x slower.
+Sub-steps are also taken when the viscous number ``nu dt / h^2`` of a step is too large for
+the explicit step (a slower or smaller swimmer; the fin ray in water is at 3.5e-4), and a
+setup that no allowed splitting makes stable is refused before the run (:mod:`.fluid`,
+"Stability envelope").
+
+Cost (``python benchmarks/fsi_step.py``, one core; docs/fsi.md): one full forward and one
+full backward transform of the pressure solver per step (the coupling works on the ray's
+box until its force is final, :mod:`.ib`), plus the momentum kernel, one lattice-Green
+assembly and two structure Newton solves: 1.29 ms per step on the 125 x 124 default grid
+(revision 3) against 2.29 ms for revision 2's solver and grid in the same run, a 4000-step
+FinRay-v0 episode in 5.3-5.9 s of CPU (measured at load 3-5 on 2 cores). The stretched-grid
+pressure solve is dense BLAS work: run one simulation per process with
+``OPENBLAS_NUM_THREADS=1`` (as the training backends set), since multi-threaded BLAS on
+shared cores was measured 3-10x slower.
 """
 
 from __future__ import annotations
@@ -67,7 +77,7 @@ import numpy as np
 
 from .errors import SimulationDiverged
 from .finray import BilaminarRay, BilaminarRayParams, RayState, StructureDivergedError
-from .fluid import FlowBoundaries, FlowState, FluidSolver
+from .fluid import MAX_VISCOUS_NUMBER, FlowBoundaries, FlowState, FluidSolver, stable_cfl
 from .grid import Grid
 from .ib import CouplingNotConverged, CouplingResult, Markers, StrongCoupling
 from .kinematics import PitchPlunge
@@ -95,19 +105,26 @@ class FinRayConfig:
     """Domain extent downstream of the mean root position, in L."""
     half_height: float = 12.0
     """Domain half height around the mean root position, in L."""
-    core: tuple[float, float, float] = (1.0, 2.5, 1.5)
+    core: tuple[float, float, float] = (1.0, 2.0, 1.5)
     """Uniform core box (upstream, downstream, half height) around the mean root, in L:
-    it must hold every shape the ray can take plus 3 cells, and the near wake. The root
+    it must hold every shape the ray can take plus 3 cells, and the near wake (the tip
+    stays within ~1 L downstream of the root, so 2 L keeps a ray length of wake on the
+    uniform cells; 2.5 L before solver revision 3, see ``stretch_ratio``). The root
     stays within |y| <= 0.25 L, so no shape leaves |y| <= 1.25 L; a root offset of
     epsilon turns the tip by about epsilon L / d (0.93 rad at epsilon = 0.007, the
     paper's largest sinusoid) on top of the pitch, so the tip stays downstream of
     x = -0.75 L up to epsilon ~ 0.015. (Measured: with the core +-1 L a random policy
     of the paper's action bound drove the tip beyond |y| = 0.9 L within 52 control
     steps.)"""
-    stretch_ratio: float = 1.1
+    stretch_ratio: float = 1.4
     """Largest growth factor of cells outside the core; 1 gives a uniform grid over the
-    whole domain (measured: 1.05 and 1.1 give the same first-cycle thrust and power to
-    4 digits, with 1.1 needing 25 % fewer cells)."""
+    whole domain. The default grid of solver revision 3 (125 x 124 cells, this ratio and
+    the core to 2 L downstream) against revision 2's (1.1 and 2.5 L, 187 x 170 cells,
+    ``python benchmarks/fsi_step.py``): first-cycle thrust -0.00 %, power +0.07 %;
+    four-cycle totals of the unactuated ray and the two best sinusoids -0.6 / -1.4 /
+    -0.1 % in thrust and -0.3 / -0.5 / -0.1 % in power. Growth 1.05 and 1.1 agree to 4
+    digits; the far field carries a smooth, nearly potential flow, and the wake has
+    decayed by the time it leaves the core."""
     ray: BilaminarRayParams = field(default_factory=BilaminarRayParams)
     """Dimensions and materials of the bilaminar ray."""
     n_elements: int = 40
@@ -235,8 +252,11 @@ class FinRaySimulation:
     def __init__(self, config: FinRayConfig | None = None, epsilon: float = 0.0) -> None:
         self.config = c = config or FinRayConfig()
         self.grid = c.grid()
+        # the envelope is checked here, with the sub-steps this simulation may take
+        self._bounds: dict[tuple[float, float], float] = {}
         self.fluid = FluidSolver(self.grid, c.viscosity, c.dt,
-                                 FlowBoundaries(velocity=(c.inflow_speed, 0.0)), c.density)
+                                 FlowBoundaries(velocity=(c.inflow_speed, 0.0)), c.density, check=False)
+        self._check_envelope()
         self.ray = BilaminarRay(c.ray, c.n_elements)
         self.coupling = StrongCoupling(self.fluid, c.coupling_tolerance,
                                        c.max_coupling_iterations, c.refresh_distance)
@@ -284,7 +304,7 @@ class FinRaySimulation:
         c = self.config
         if self._cfl is None:
             self._cfl = self.fluid.cfl(c.dt)
-        k = min(c.max_substeps, max(1, int(np.ceil(self._cfl / c.substep_cfl - 1e-12))))
+        k = min(c.max_substeps, self._substeps_needed(self._cfl))
         h = c.dt / k
         start_epsilon = self.epsilon
         thrust = power = slip = 0.0
@@ -308,6 +328,42 @@ class FinRaySimulation:
             slip=slip,
             substeps=k,
         )
+
+    # -- stability envelope -------------------------------------------------------------------
+    def _cfl_bound(self, dt: float, target: float) -> float:
+        """``target`` (``substep_cfl`` or ``max_cfl``, chosen for inviscid flow) scaled down by
+        the viscous number of a step ``dt``: the explicit step's stable CFL falls from 0.58
+        to 0 as ``nu dt / h^2`` rises to 1/8 (:func:`.fluid.stable_cfl`). The fin ray in water
+        (``nu dt / h^2 = 3.5e-4``) keeps ``target``."""
+        key = (dt, target)
+        if key not in self._bounds:  # a handful of (sub-)step lengths per run
+            self._bounds[key] = min(target, target * self.fluid.stable_cfl(dt) / stable_cfl(0.0))
+        return self._bounds[key]
+
+    def _substeps_needed(self, cfl: float) -> int:
+        """Fewest equal sub-steps of ``dt`` whose CFL ``cfl / k`` is within the sub-step bound
+        (``max_substeps + 1`` if none up to ``max_substeps`` is)."""
+        c = self.config
+        k = max(1, int(np.ceil(cfl / c.substep_cfl - 1e-12)))
+        while k <= c.max_substeps and not cfl / k <= self._cfl_bound(c.dt / k, c.substep_cfl):
+            k += 1
+        return k
+
+    def _check_envelope(self) -> None:
+        """Refuse, before a run, a setup whose inflow alone is unstable even at the smallest
+        allowed sub-step (viscous number at or beyond 1/8, or the CFL beyond the stable one
+        at that viscous number, :func:`.fluid.stable_cfl`)."""
+        c, fluid = self.config, self.fluid
+        dt_sub = c.dt / c.max_substeps
+        d, cfl = fluid.viscous_number(dt_sub), fluid.cfl(dt_sub)
+        limit = fluid.stable_cfl(dt_sub)
+        if d >= MAX_VISCOUS_NUMBER or not cfl <= limit:
+            raise ValueError(
+                f"the step is unstable even split into max_substeps = {c.max_substeps} sub-steps of "
+                f"{dt_sub:.4g} s: viscous number nu dt/h^2 = {d:.4g} (limit {MAX_VISCOUS_NUMBER}) leaves "
+                f"a stable advective CFL of {limit:.4g}, and the inflow alone has CFL {cfl:.4g}; lower "
+                f"dt (below {c.max_substeps * fluid.largest_stable_dt():.4g} s for the inflow alone, with "
+                "a margin for the faster flow round the ray), coarsen the grid or raise max_substeps")
 
     def _substep(self, dt: float, epsilon: float) -> tuple[float, float, int, float, int]:
         """Phases 1-6 over ``dt``: thrust, power, coupling passes, slip, corrections."""
@@ -352,7 +408,7 @@ class FinRaySimulation:
                 load_ref = -result.force
         except CouplingNotConverged as error:
             raise SimulationDiverged(self.step_index, "coupling_residual", error.residual,
-                                     c.coupling_tolerance) from error
+                                     c.coupling_tolerance, detail=error.cause) from error
         except StructureDivergedError as error:
             raise SimulationDiverged(self.step_index, "structure") from error
         except ValueError as error:  # the structure rejects a non-finite load
@@ -370,8 +426,9 @@ class FinRaySimulation:
         self._cfl = cfl * c.dt / dt  # at the nominal step: decides the next step's sub-steps
         if not (np.isfinite(cfl) and np.all(np.isfinite(result.force))):
             raise SimulationDiverged(self.step_index, "nan")
-        if not cfl <= c.max_cfl:
-            raise SimulationDiverged(self.step_index, "cfl", cfl, c.max_cfl)
+        bound = self._cfl_bound(dt, c.max_cfl)
+        if not cfl <= bound:
+            raise SimulationDiverged(self.step_index, "cfl", cfl, bound)
         if not slip <= c.max_slip:
             raise SimulationDiverged(self.step_index, "coupling_residual", slip, c.max_slip)
 
