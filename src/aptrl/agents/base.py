@@ -12,16 +12,20 @@ import copy
 import dataclasses
 import warnings
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
+from aptrl.agents import execution
 from aptrl.agents.config import AgentConfig
+from aptrl.agents.execution import set_threads
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 class Batch(NamedTuple):
@@ -134,11 +138,42 @@ class Agent(ABC):
         """Actions in [-1, 1] for ``(B, obs_dim)`` observations, from the learner's own networks."""
 
     @abstractmethod
-    def update(self, batch: Batch) -> dict[str, float]:
-        """One gradient step on ``batch``; returns scalar metrics (losses, alpha, ...).
+    def step(self, batch: Batch) -> None:
+        """One gradient update on ``batch``, without waiting for the device.
 
-        Increments :attr:`updates`. The metric names are the same at every call.
+        Increments :attr:`updates`. Nothing is copied back to the host, so a GPU learner
+        can queue updates back to back; read the metrics with :meth:`metrics` when
+        they are to be written, not after every update.
         """
+
+    @abstractmethod
+    def metrics(self) -> dict[str, float]:
+        """Scalar metrics (losses, alpha, ...) of the latest :meth:`step`; ``{}`` before the first.
+
+        The metric names are the same after every update. On a GPU this waits for the
+        update to finish (one device-to-host copy).
+        """
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """:meth:`step`, then its :meth:`metrics` (one host synchronisation per call)."""
+        self.step(batch)
+        return self.metrics()
+
+    def set_threads(self, n: int) -> None:
+        """Use ``n`` torch intra-op threads for the updates from now on (process-wide).
+
+        Meant to be called while training runs, when the cores left to the learner change
+        (workers paused or resumed); it also holds for compiled updates.
+
+        Raises:
+            ValueError: ``n`` < 1.
+        """
+        set_threads(n)
+
+    @property
+    def threads(self) -> int:
+        """The torch intra-op threads the updates use now."""
+        return torch.get_num_threads()
 
     @abstractmethod
     def actor_spec(self) -> ActorSpec:
@@ -170,11 +205,17 @@ def seeded_init(seed: int) -> Iterator[None]:
 
 
 class ActorCriticAgent(Agent):
-    """The plumbing SAC, TD3 and DDPG share: device, seeding, acting, weights, checkpoints.
+    """The plumbing SAC, TD3 and DDPG share: device, precision, seeding, acting, weights,
+    metrics, checkpoints.
 
     A subclass sets ``algo``, builds ``self.actor`` (an :class:`Actor` on ``self.device``)
-    and its critics and optimisers, implements :meth:`update`, and lists everything a
-    checkpoint must hold in :meth:`_checkpointed`.
+    and its critics and optimisers (with :meth:`_adam`), implements :meth:`_step`, and
+    lists everything a checkpoint must hold in :meth:`_checkpointed`.
+
+    Speed options of the config (:mod:`aptrl.agents.execution`): ``precision`` is
+    resolved once, here (:attr:`precision`); a subclass runs its forward passes inside
+    :meth:`_autocast` and passes the loss functions it wants compiled through
+    :meth:`_maybe_compile`.
 
     Randomness: network initialisation uses torch's CPU RNG seeded with ``seed``
     (:func:`seeded_init`); the noise inside updates (SAC's reparameterised samples,
@@ -196,12 +237,58 @@ class ActorCriticAgent(Agent):
         self.config = config
         self._seed = int(seed)
         self.device = resolve_device(config.device)
+        self.amp_dtype = execution.resolve_precision(config.precision, self.device)
+        self.precision = "fp32" if self.amp_dtype is None else "bf16"
+        """The precision in force (``config.precision`` with ``auto`` resolved)."""
+        if config.compile:
+            problem = execution.compile_problem(self.device)
+            if problem is not None:
+                raise ValueError(f"compile: {problem}; set compile to false")
         self.updates = 0
         self.generator = torch.Generator(device=self.device).manual_seed(self._seed + 1)
+        # The latest update's metrics as one device tensor, and its names; read on demand.
+        self._metric_names: tuple[str, ...] = ()
+        self._metric_values: torch.Tensor | None = None
+        self._metric_cache: dict[str, float] | None = None
 
     @abstractmethod
     def _checkpointed(self) -> dict[str, nn.Module | torch.optim.Optimizer | torch.Tensor]:
         """Everything with state to save, by name (networks, targets, optimisers, log_alpha)."""
+
+    @abstractmethod
+    def _step(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """The gradient update on ``batch`` (on the device); its metrics as 0-d tensors."""
+
+    def step(self, batch: Batch) -> None:
+        if self.config.compile:
+            execution.cudagraph_step_begin(self.device)
+        metrics = self._step(self._on_device(batch))
+        self.updates += 1
+        # One stacked tensor: an asynchronous kernel, and a copy that a later CUDA-graph
+        # replay cannot overwrite.
+        self._metric_names = tuple(metrics)
+        self._metric_values = torch.stack([v.detach().float().reshape(()) for v in metrics.values()])
+        self._metric_cache = None
+
+    def metrics(self) -> dict[str, float]:
+        if self._metric_values is None:
+            return {}
+        if self._metric_cache is None:
+            values = self._metric_values.tolist()  # the one device-to-host copy
+            self._metric_cache = dict(zip(self._metric_names, values, strict=True))
+        return dict(self._metric_cache)
+
+    def _autocast(self) -> AbstractContextManager[Any]:
+        """The precision context of forward passes (bf16 autocast, or nothing for fp32)."""
+        return execution.autocast(self.device, self.amp_dtype)
+
+    def _adam(self, params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
+        """Adam with the config's kernel (``adam``)."""
+        return execution.adam(params, lr, self.config.adam, self.device)
+
+    def _maybe_compile(self, fn: F) -> F:
+        """``fn`` compiled when ``config.compile`` is set, else ``fn`` itself."""
+        return execution.compiled(fn, self.device) if self.config.compile else fn
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         return self.actor.act(obs, deterministic)
@@ -246,6 +333,8 @@ class ActorCriticAgent(Agent):
             if isinstance(obj, torch.Tensor):
                 with torch.no_grad():
                     obj.copy_(state[name])
+            elif isinstance(obj, torch.optim.Optimizer):
+                obj.load_state_dict(_keep_kernel(state[name], obj))
             else:
                 obj.load_state_dict(state[name])
         self.updates = int(state["updates"])
@@ -261,3 +350,15 @@ class ActorCriticAgent(Agent):
                 stacklevel=2,
             )
             self.generator.manual_seed(self._seed + 1 + self.updates)
+
+
+def _keep_kernel(saved: dict[str, Any], optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """``saved`` optimiser state with ``optimizer``'s kernel flags (fused, foreach).
+
+    An optimiser's state dict carries its kernel flags in every parameter group, and
+    loading it would switch this agent to the kernel of the run that saved it (an old
+    checkpoint: the slow per-tensor loop). The kernel is a property of this learner's
+    config, not of the training state.
+    """
+    flags = {k: optimizer.param_groups[0][k] for k in ("fused", "foreach") if k in optimizer.param_groups[0]}
+    return {**saved, "param_groups": [{**group, **flags} for group in saved["param_groups"]]}

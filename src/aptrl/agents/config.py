@@ -19,6 +19,12 @@ from dataclasses import dataclass
 
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
+PRECISIONS = ("fp32", "bf16", "auto")
+"""Values of ``precision`` (see :mod:`aptrl.agents.execution`)."""
+
+ADAM_KERNELS = ("auto", "fused", "foreach", "loop")
+"""Values of ``adam`` (see :mod:`aptrl.agents.execution`)."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class AgentConfig:
@@ -45,6 +51,23 @@ class AgentConfig:
     device: str = "auto"
     """Learner device: 'auto' (CUDA when present, else CPU), 'cpu', 'cuda' or 'cuda:N'."""
 
+    precision: str = "auto"
+    """Matmul precision of the updates: 'fp32'; 'bf16' (bfloat16 autocast with float32 weights and
+    Adam state; needs a CPU with AMX-BF16/AVX512-BF16 or a GPU with bf16); 'auto' (fp32 for now:
+    bf16 is not yet shown to learn as well as fp32)."""
+
+    adam: str = "auto"
+    """Adam kernel: 'fused' (one pass over an optimiser's parameters), 'foreach' (multi-tensor),
+    'loop' (tensor by tensor, torch's CPU default), 'auto' (fused on CPU and CUDA)."""
+
+    compile: bool = False
+    """torch.compile the losses and their gradients (C++ kernels on the CPU, CUDA graphs on a GPU);
+    the first updates take seconds to compile."""
+
+    prefetch: int = 2
+    """Batches a background thread samples from the replay buffer (and moves to the device) ahead of
+    the updates; 0 samples in the update loop."""
+
     def __post_init__(self) -> None:
         # YAML/JSON give lists; the dataclass promises a tuple of ints.
         try:
@@ -60,6 +83,10 @@ class AgentConfig:
         self._check("batch_size", self.batch_size >= 1, ">= 1")
         device_ok = _DEVICE.fullmatch(self.device) is not None
         self._check("device", device_ok, "'auto', 'cpu', 'cuda' or 'cuda:N'")
+        self._check("precision", self.precision in PRECISIONS, "one of " + ", ".join(map(repr, PRECISIONS)))
+        self._check("adam", self.adam in ADAM_KERNELS, "one of " + ", ".join(map(repr, ADAM_KERNELS)))
+        self._check("compile", isinstance(self.compile, bool), "true or false")
+        self._check("prefetch", isinstance(self.prefetch, int) and self.prefetch >= 0, "an integer >= 0")
 
     def _check(self, name: str, ok: bool, requirement: str) -> None:
         value = getattr(self, name)

@@ -47,11 +47,12 @@ class QEnsemble(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q values of every member, shape ``(n, B)``."""
         x = torch.cat([obs, action], dim=-1)
-        return torch.stack([q(x).squeeze(-1) for q in self.qs])
+        # float32 out under bf16 autocast too: the losses built on Q are kept in float32
+        return torch.stack([q(x).squeeze(-1) for q in self.qs]).float()
 
     def member(self, i: int, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``Q_i(s, a)`` alone, shape ``(B,)`` (TD3's actor follows Q_1 only)."""
-        return self.qs[i](torch.cat([obs, action], dim=-1)).squeeze(-1)
+        return self.qs[i](torch.cat([obs, action], dim=-1)).squeeze(-1).float()
 
 
 class SquashedGaussianActor(Actor):
@@ -63,10 +64,13 @@ class SquashedGaussianActor(Actor):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
         super().__init__()
+        self.act_dim = int(act_dim)
         self.net = mlp(obs_dim, 2 * act_dim, hidden)
 
     def _mean_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        # float32 even under bf16 autocast: exp, softplus and the log-probability sum
+        # lose too much in bfloat16's 8-bit mantissa (a no-op in float32).
+        mean, log_std = self.net(obs).float().chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
@@ -79,8 +83,16 @@ class SquashedGaussianActor(Actor):
         ``eps`` is drawn from ``generator`` (on the generator's device, then moved), so
         the draw does not touch torch's global RNG.
         """
+        eps = standard_normal((obs.shape[0], self.act_dim), generator).to(obs.device)
+        return self.sample_with_noise(obs, eps)
+
+    def sample_with_noise(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`sample` with the standard normal draw ``eps`` ``(B, act_dim)`` given.
+
+        The learner draws ``eps`` itself, outside the part of the update that
+        :func:`torch.compile` traces (a generator argument would break the graph).
+        """
         mean, log_std = self._mean_log_std(obs)
-        eps = torch.randn(mean.shape, generator=generator, device=generator.device, dtype=mean.dtype).to(mean.device)
         u = mean + log_std.exp() * eps
         # log N(u; mu, sigma) with (u - mu) / sigma = eps exactly.
         log_prob = (-0.5 * eps.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
@@ -110,8 +122,8 @@ class DeterministicActor(Actor):
         self.exploration_noise = float(exploration_noise)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action ``tanh(f(s))``, differentiable."""
-        return torch.tanh(self.net(obs))
+        """The deterministic action ``tanh(f(s))``, differentiable (float32 under autocast too)."""
+        return torch.tanh(self.net(obs).float())
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
@@ -122,11 +134,19 @@ class DeterministicActor(Actor):
         return self._to_numpy(action)
 
 
+def standard_normal(shape: tuple[int, ...], generator: torch.Generator) -> torch.Tensor:
+    """``N(0, 1)`` float32 draws from ``generator``, on the generator's device."""
+    return torch.randn(shape, generator=generator, device=generator.device)
+
+
 @torch.no_grad()
 def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """``theta' <- tau * theta + (1 - tau) * theta'`` (SAC Alg. 1; TD3 Alg. 1)."""
-    for t, o in zip(target.parameters(), online.parameters(), strict=True):
-        t.lerp_(o, tau)
+    """``theta' <- tau * theta + (1 - tau) * theta'`` (SAC Alg. 1; TD3 Alg. 1), one multi-tensor kernel."""
+    targets: list[torch.Tensor] = list(target.parameters())
+    onlines: list[torch.Tensor] = list(online.parameters())
+    if len(targets) != len(onlines):
+        raise ValueError(f"target has {len(targets)} parameters, online network {len(onlines)}")
+    torch._foreach_lerp_(targets, onlines, tau)
 
 
 @contextmanager
@@ -148,9 +168,3 @@ def gradient_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
-
-
-def scalars(**metrics: torch.Tensor) -> dict[str, float]:
-    """0-d tensors as Python floats, with a single device-to-host copy (one GPU sync)."""
-    values = torch.stack([v.detach().float() for v in metrics.values()]).tolist()
-    return dict(zip(metrics, values, strict=True))

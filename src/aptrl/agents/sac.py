@@ -23,7 +23,7 @@ from aptrl.agents.networks import (
     frozen,
     gradient_step,
     polyak_update,
-    scalars,
+    standard_normal,
 )
 
 
@@ -36,7 +36,7 @@ class SAC(ActorCriticAgent):
         config: Hyper-parameters; :class:`~aptrl.agents.config.SACConfig` defaults if None.
         seed: Seeds the initial weights and all noise of this agent.
 
-    :meth:`update` returns ``critic_loss``, ``actor_loss``, ``alpha`` (the value used in
+    :meth:`metrics` gives ``critic_loss``, ``actor_loss``, ``alpha`` (the value used in
     this update), ``alpha_loss`` (0 with a fixed alpha), ``q_mean`` (mean Q_1 of the
     batch) and ``entropy`` (``-log pi`` averaged over the batch's sampled actions).
     """
@@ -53,65 +53,73 @@ class SAC(ActorCriticAgent):
             self.critic = QEnsemble(obs_dim, act_dim, config.hidden, n=2).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor.seed(seed)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        self.actor_optimizer = self._adam(self.actor.parameters(), config.lr_actor)
+        self.critic_optimizer = self._adam(self.critic.parameters(), config.lr_critic)
 
         # Temperature as log(alpha), so it stays positive under gradient steps.
         self.log_alpha = torch.tensor(math.log(config.alpha), device=self.device, requires_grad=config.autotune_alpha)
         self.target_entropy = config.target_entropy_per_dim * act_dim
         self.alpha_optimizer: torch.optim.Optimizer | None = None
         if config.autotune_alpha:
-            self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=config.lr_alpha)
+            self.alpha_optimizer = self._adam([self.log_alpha], config.lr_alpha)
+        self._critic_loss = self._maybe_compile(self._critic_loss_eager)
+        self._actor_loss = self._maybe_compile(self._actor_loss_eager)
 
     @property
     def alpha(self) -> float:
-        """Current entropy temperature."""
+        """Current entropy temperature (a host synchronisation on a GPU)."""
         return self.log_alpha.exp().item()
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        batch = self._on_device(batch)
+    def _step(self, batch: Batch) -> dict[str, Tensor]:
+        # The reparameterisation noise of both policy samples, drawn here in the order the
+        # losses use it, from the agent's own generator (see ActorCriticAgent).
+        shape = (batch.obs.shape[0], self.act_dim)
+        eps_next = standard_normal(shape, self.generator)
+        eps = standard_normal(shape, self.generator)
         alpha = self.log_alpha.detach().exp()
-        critic_loss, q_mean = self._update_critic(batch, alpha)
-        actor_loss, log_prob = self._update_actor(batch.obs, alpha)
+
+        critic_loss, q_mean = self._critic_loss(batch, alpha, eps_next)
+        gradient_step(self.critic_optimizer, critic_loss)
+        with frozen(self.critic):
+            actor_loss, log_prob = self._actor_loss(batch.obs, alpha, eps)
+            gradient_step(self.actor_optimizer, actor_loss)
+        log_prob = log_prob.detach()
         alpha_loss = self._update_alpha(log_prob)
         polyak_update(self.critic_target, self.critic, self.config.tau)
-        self.updates += 1
-        return scalars(
-            critic_loss=critic_loss,
-            actor_loss=actor_loss,
-            alpha=alpha,
-            alpha_loss=alpha_loss,
-            q_mean=q_mean,
-            entropy=-log_prob.mean(),
-        )
+        return {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "alpha": alpha,
+            "alpha_loss": alpha_loss,
+            "q_mean": q_mean,
+            "entropy": -log_prob.mean(),
+        }
 
-    def _update_critic(self, batch: Batch, alpha: torch.Tensor) -> tuple[Tensor, Tensor]:
-        """Soft Bellman residual J_Q (sec. 4.2), with the clipped double-Q target.
+    def _critic_loss_eager(self, batch: Batch, alpha: Tensor, eps_next: Tensor) -> tuple[Tensor, Tensor]:
+        """Soft Bellman residual J_Q (sec. 4.2), with the clipped double-Q target; and mean Q_1.
 
         y = r + gamma (1 - done) [min_i Q'_i(s', a') - alpha log pi(a'|s')],  a' ~ pi(.|s')
         J_Q = 1/2 sum_i E[(Q_i(s, a) - y)^2]
         """
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(batch.next_obs, self.generator)
-            next_q = self.critic_target(batch.next_obs, next_action).min(dim=0).values
-            soft_value = next_q - alpha * next_log_prob  # soft state value V(s') (sec. 4.1)
-            target = batch.reward + self.config.gamma * (1.0 - batch.done) * soft_value
-        q = self.critic(batch.obs, batch.action)  # (2, B)
+        with self._autocast():
+            with torch.no_grad():
+                next_action, next_log_prob = self.actor.sample_with_noise(batch.next_obs, eps_next)
+                next_q = self.critic_target(batch.next_obs, next_action).min(dim=0).values
+                soft_value = next_q - alpha * next_log_prob  # soft state value V(s') (sec. 4.1)
+                target = batch.reward + self.config.gamma * (1.0 - batch.done) * soft_value
+            q = self.critic(batch.obs, batch.action)  # (2, B), float32
         loss = 0.5 * F.mse_loss(q, target.expand_as(q), reduction="none").mean(dim=1).sum()
-        gradient_step(self.critic_optimizer, loss)
-        return loss, q[0].mean()
+        return loss, q[0].detach().mean()
 
-    def _update_actor(self, obs: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
-        """Policy loss J_pi with the reparameterisation a = f(eps; s) (sec. 4.2):
+    def _actor_loss_eager(self, obs: Tensor, alpha: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
+        """Policy loss J_pi with the reparameterisation a = f(eps; s) (sec. 4.2), and log pi(a|s):
 
         J_pi = E_s E_eps[alpha log pi(f(eps; s)|s) - min_i Q_i(s, f(eps; s))]
         """
-        with frozen(self.critic):
-            action, log_prob = self.actor.sample(obs, self.generator)
+        with self._autocast():
+            action, log_prob = self.actor.sample_with_noise(obs, eps)
             q = self.critic(obs, action).min(dim=0).values
-            loss = (alpha * log_prob - q).mean()
-            gradient_step(self.actor_optimizer, loss)
-        return loss, log_prob.detach()
+        return (alpha * log_prob - q).mean(), log_prob
 
     def _update_alpha(self, log_prob: Tensor) -> Tensor:
         """Temperature loss (sec. 5, "Automating entropy adjustment"):

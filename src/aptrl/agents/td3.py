@@ -28,7 +28,7 @@ from aptrl.agents.networks import (
     frozen,
     gradient_step,
     polyak_update,
-    scalars,
+    standard_normal,
 )
 
 
@@ -45,7 +45,7 @@ class DeterministicActorCritic(ActorCriticAgent):
         target_noise: Std of the target policy smoothing noise (0 disables it).
         target_noise_clip: Clip of the smoothing noise.
 
-    :meth:`update` returns ``critic_loss``, ``actor_loss`` (of the latest actor update;
+    :meth:`metrics` gives ``critic_loss``, ``actor_loss`` (of the latest actor update;
     NaN before the first), ``actor_updated`` (1.0 when this call stepped the actor,
     else 0.0) and ``q_mean`` (mean Q_1 of the batch).
     """
@@ -75,56 +75,61 @@ class DeterministicActorCritic(ActorCriticAgent):
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor.seed(seed)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        self.actor_optimizer = self._adam(self.actor.parameters(), config.lr_actor)
+        self.critic_optimizer = self._adam(self.critic.parameters(), config.lr_critic)
         # Loss of the latest actor update, reported by every update (NaN before the first).
-        self._actor_loss = torch.tensor(float("nan"), device=self.device)
+        self._latest_actor_loss = torch.tensor(float("nan"), device=self.device)
+        self._critic_loss = self._maybe_compile(self._critic_loss_eager)
+        self._actor_loss = self._maybe_compile(self._actor_loss_eager)
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        batch = self._on_device(batch)
-        critic_loss, q_mean = self._update_critic(batch)
+    def _step(self, batch: Batch) -> dict[str, Tensor]:
+        noise = None
+        if self.target_noise > 0:  # drawn here, outside what torch.compile traces
+            noise = standard_normal((batch.obs.shape[0], self.act_dim), self.generator)
+        critic_loss, q_mean = self._critic_loss(batch, noise)
+        gradient_step(self.critic_optimizer, critic_loss)
+        # a Python counter, not a device value: deciding costs no synchronisation
         actor_updated = (self.updates + 1) % self.policy_delay == 0
         if actor_updated:
-            self._actor_loss = self._update_actor(batch.obs).detach()
+            with frozen(self.critic):
+                actor_loss = self._actor_loss(batch.obs)
+                gradient_step(self.actor_optimizer, actor_loss)
+            self._latest_actor_loss = actor_loss.detach()
             # TD3 Algorithm 1: the targets move only together with the actor.
             polyak_update(self.actor_target, self.actor, self.config.tau)
             polyak_update(self.critic_target, self.critic, self.config.tau)
-        self.updates += 1
-        return scalars(
-            critic_loss=critic_loss,
-            actor_loss=self._actor_loss,
-            actor_updated=torch.tensor(float(actor_updated), device=self.device),
-            q_mean=q_mean,
-        )
+        return {
+            "critic_loss": critic_loss,
+            "actor_loss": self._latest_actor_loss,
+            "actor_updated": torch.tensor(float(actor_updated), device=self.device),
+            "q_mean": q_mean,
+        }
 
-    def _update_critic(self, batch: Batch) -> tuple[Tensor, Tensor]:
-        """Regression onto the clipped double-Q target with target policy smoothing:
+    def _critic_loss_eager(self, batch: Batch, noise: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Regression onto the clipped double-Q target with target policy smoothing; and mean Q_1:
 
         a' = clip(pi'(s') + clip(eps, -c, c), -1, 1),  eps ~ N(0, target_noise^2)
         y  = r + gamma (1 - done) min_i Q'_i(s', a')
         J_Q = sum_i E[(Q_i(s, a) - y)^2]
-        """
-        with torch.no_grad():
-            next_action = self.actor_target(batch.next_obs)
-            if self.target_noise > 0:
-                eps = self.target_noise * torch.randn(
-                    next_action.shape, generator=self.generator, device=self.generator.device
-                )
-                eps = eps.clamp(-self.target_noise_clip, self.target_noise_clip)
-                next_action = (next_action + eps).clamp(-1.0, 1.0)
-            next_q = self.critic_target(batch.next_obs, next_action).min(dim=0).values
-            target = batch.reward + self.config.gamma * (1.0 - batch.done) * next_q
-        q = self.critic(batch.obs, batch.action)  # (n_critics, B)
-        loss = F.mse_loss(q, target.expand_as(q), reduction="none").mean(dim=1).sum()
-        gradient_step(self.critic_optimizer, loss)
-        return loss, q[0].mean()
 
-    def _update_actor(self, obs: Tensor) -> Tensor:
+        ``noise`` is the standard normal draw behind eps (None without smoothing).
+        """
+        with self._autocast():
+            with torch.no_grad():
+                next_action = self.actor_target(batch.next_obs)
+                if noise is not None:
+                    eps = (self.target_noise * noise).clamp(-self.target_noise_clip, self.target_noise_clip)
+                    next_action = (next_action + eps).clamp(-1.0, 1.0)
+                next_q = self.critic_target(batch.next_obs, next_action).min(dim=0).values
+                target = batch.reward + self.config.gamma * (1.0 - batch.done) * next_q
+            q = self.critic(batch.obs, batch.action)  # (n_critics, B), float32
+        loss = F.mse_loss(q, target.expand_as(q), reduction="none").mean(dim=1).sum()
+        return loss, q[0].detach().mean()
+
+    def _actor_loss_eager(self, obs: Tensor) -> Tensor:
         """Deterministic policy gradient (Silver et al. 2014) through Q_1: J = -E[Q_1(s, pi(s))]."""
-        with frozen(self.critic):
-            loss = -self.critic.member(0, obs, self.actor(obs)).mean()
-            gradient_step(self.actor_optimizer, loss)
-        return loss
+        with self._autocast():
+            return -self.critic.member(0, obs, self.actor(obs)).mean()
 
     def actor_spec(self) -> ActorSpec:
         return ActorSpec(self.algo, self.obs_dim, self.act_dim, self.config.hidden, self.config.exploration_noise)
@@ -137,7 +142,7 @@ class DeterministicActorCritic(ActorCriticAgent):
             "critic_target": self.critic_target,
             "actor_optimizer": self.actor_optimizer,
             "critic_optimizer": self.critic_optimizer,
-            "actor_loss": self._actor_loss,
+            "actor_loss": self._latest_actor_loss,
         }
 
 

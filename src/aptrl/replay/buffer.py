@@ -13,6 +13,7 @@ Every transition keeps, next to ``(obs, action, reward, next_obs)``:
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -50,6 +51,12 @@ class ReplayBuffer:
         obs_dim, act_dim: flat observation and action sizes.
         physics_keys: names of the physical quantities stored per transition.
         seed: seed of the sampling generator (sampling is reproducible).
+
+    Thread safety: :meth:`add`, :meth:`sample`, :meth:`sample_packed`, :meth:`relabel`
+    and :meth:`load` hold one lock, so a background sampler
+    (:class:`~aptrl.replay.prefetch.BatchPrefetcher`) never reads a half-written
+    transition. :attr:`generation` counts the changes that invalidate batches sampled
+    earlier (a relabel, a load).
     """
 
     def __init__(
@@ -72,11 +79,17 @@ class ReplayBuffer:
         self.total_inserted = 0
         self._next = 0
         self.rng = np.random.default_rng(seed)
+        self.generation = 0
+        self._lock = threading.Lock()
 
     def add(self, records: np.ndarray) -> None:
         """Append records of :func:`transition_dtype` (any number, oldest overwritten first)."""
         if records.dtype != self.dtype:
             raise ValueError(f"records have dtype {records.dtype}, buffer stores {self.dtype}")
+        with self._lock:
+            self._add(records)
+
+    def _add(self, records: np.ndarray) -> None:
         n = len(records)
         if n == 0:
             return
@@ -92,25 +105,51 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, device: torch.device | str = "cpu") -> Batch:
         """A uniform mini-batch (with replacement) on ``device``."""
-        if self.size == 0:
-            raise RuntimeError("cannot sample from an empty replay buffer")
-        idx = self.rng.integers(0, self.size, size=batch_size)
-        rows = self.data[idx]
-        dev = torch.device(device)
+        packed, _ = self.sample_packed(batch_size)
+        return self.unpack(torch.from_numpy(packed).to(torch.device(device)), batch_size)
 
-        def t(x: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32).to(dev)
+    def sample_packed(self, batch_size: int) -> tuple[np.ndarray, int]:
+        """The rows of a uniform mini-batch as one float32 array, and the :attr:`generation`.
 
+        The array holds ``obs, action, reward, next_obs, done`` one after another
+        (:meth:`unpack` makes the :class:`Batch` of views), so moving a batch to a GPU is
+        one copy. :meth:`sample` draws the same batches from the same generator state.
+        """
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        n_obs, n_act = batch_size * self.obs_dim, batch_size * self.act_dim
+        packed = np.empty(2 * n_obs + n_act + 2 * batch_size, dtype=np.float32)
+        with self._lock:
+            if self.size == 0:
+                raise RuntimeError("cannot sample from an empty replay buffer")
+            idx = self.rng.integers(0, self.size, size=batch_size)
+            rows = self.data[idx]
+            generation = self.generation
+        fields = (rows["obs"], rows["action"], rows["reward"], rows["next_obs"], rows["terminated"])
+        start = 0
+        for x in fields:
+            packed[start : start + x.size] = x.reshape(-1)
+            start += x.size
+        return packed, generation
+
+    def unpack(self, packed: torch.Tensor, batch_size: int) -> Batch:
+        """The :class:`Batch` of views into a :meth:`sample_packed` array (as a tensor, any device)."""
+        n_obs, n_act = batch_size * self.obs_dim, batch_size * self.act_dim
+        obs, action, reward, next_obs, done = packed.split([n_obs, n_act, batch_size, n_obs, batch_size])
         return Batch(
-            obs=t(rows["obs"]),
-            action=t(rows["action"]),
-            reward=t(rows["reward"]),
-            next_obs=t(rows["next_obs"]),
-            done=t(rows["terminated"]),
+            obs=obs.view(batch_size, self.obs_dim),
+            action=action.view(batch_size, self.act_dim),
+            reward=reward,
+            next_obs=next_obs.view(batch_size, self.obs_dim),
+            done=done,
         )
 
     def stored(self) -> np.ndarray:
         """The stored records in insertion order (a copy)."""
+        with self._lock:
+            return self._stored()
+
+    def _stored(self) -> np.ndarray:
         if self.size < self.capacity:
             return self.data[: self.size].copy()
         return np.roll(self.data, -self._next).copy()
@@ -126,25 +165,29 @@ class ReplayBuffer:
         ``reward_fn`` receives a mapping name -> array over the stored transitions and
         returns the new rewards (same length). Used at a GSLF stage switch.
         """
-        rewards = np.asarray(reward_fn(self.physics()), dtype=np.float32)
-        if rewards.shape != (self.size,):
-            raise ValueError(f"reward_fn returned shape {rewards.shape}, expected ({self.size},)")
-        if not np.all(np.isfinite(rewards)):
-            raise ValueError("reward_fn returned non-finite rewards")
-        self.data["reward"][: self.size] = rewards
+        with self._lock:
+            rewards = np.asarray(reward_fn(self.physics()), dtype=np.float32)
+            if rewards.shape != (self.size,):
+                raise ValueError(f"reward_fn returned shape {rewards.shape}, expected ({self.size},)")
+            if not np.all(np.isfinite(rewards)):
+                raise ValueError("reward_fn returned non-finite rewards")
+            self.data["reward"][: self.size] = rewards
+            self.generation += 1  # batches sampled before carry the old rewards
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:
         """Write the stored transitions and the sampler state to ``path`` (.npz, atomic)."""
         path = Path(path)
         tmp = path.with_name(path.name + ".tmp.npz")
+        with self._lock:  # records and sampler state of one moment
+            records, total, rng = self._stored(), self.total_inserted, repr(self.rng.bit_generator.state)
         np.savez(
             tmp,
-            records=self.stored(),
-            total_inserted=self.total_inserted,
+            records=records,
+            total_inserted=total,
             capacity=self.capacity,
             physics_keys=np.array(self.physics_keys, dtype=str),
-            rng=np.frombuffer(repr(self.rng.bit_generator.state).encode(), dtype=np.uint8),
+            rng=np.frombuffer(rng.encode(), dtype=np.uint8),
         )
         tmp.replace(path)
 
@@ -155,12 +198,15 @@ class ReplayBuffer:
             keys = tuple(str(k) for k in f["physics_keys"])
             if keys != self.physics_keys or records.dtype != self.dtype:
                 raise ValueError(f"buffer file {path} has another layout ({keys}, {records.dtype})")
-            self.data[:] = np.zeros(1, dtype=self.dtype)
-            self.size = 0
-            self._next = 0
-            self.total_inserted = 0
-            self.add(records)
-            self.total_inserted = int(f["total_inserted"])
             import ast
 
-            self.rng.bit_generator.state = ast.literal_eval(bytes(f["rng"]).decode())
+            rng_state = ast.literal_eval(bytes(f["rng"]).decode())
+            with self._lock:
+                self.data[:] = np.zeros(1, dtype=self.dtype)
+                self.size = 0
+                self._next = 0
+                self.total_inserted = 0
+                self._add(records)
+                self.total_inserted = int(f["total_inserted"])
+                self.rng.bit_generator.state = rng_state
+                self.generation += 1
