@@ -163,7 +163,9 @@ class Agent(ABC):
         """Use ``n`` torch intra-op threads for the updates from now on (process-wide).
 
         Meant to be called while training runs, when the cores left to the learner change
-        (workers paused or resumed); it also holds for compiled updates.
+        (workers paused or resumed). A learner compiled on the CPU (``compile``) keeps the
+        thread count of its compilation in its fused element-wise kernels; its matmuls
+        follow ``n``.
 
         Raises:
             ValueError: ``n`` < 1.

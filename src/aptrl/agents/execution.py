@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import platform
 import sys
+import warnings
 from collections.abc import Callable, Iterable
 from functools import cache
 from pathlib import Path
@@ -163,11 +164,20 @@ def compile_problem(device: torch.device) -> str | None:
     return None
 
 
+CPU_COMPILE_IS_SLOWER = (
+    "compile on a CPU learner: benchmarks/learner.py measured compiled SAC updates slower than eager ones "
+    "on an AMX CPU (0.8-0.9x in fp32, 0.6-0.9x in bf16); compile is meant for CUDA learners (CUDA graphs)"
+)
+
+
 def compiled(fn: F, device: torch.device) -> F:
     """``fn`` through :func:`torch.compile`: CUDA graphs on a GPU, inductor's C++ on the CPU.
 
     The first call compiles (tens of seconds); a failure there is re-raised with the
-    way out (``compile false``) in the message.
+    way out (``compile false``) in the message. On the CPU it warns: there compiled
+    updates measured slower than eager ones (:data:`CPU_COMPILE_IS_SLOWER`), so the
+    option stays for GPUs, where CUDA graphs remove the launch overhead of an update's
+    ~100 small kernels (not measured here: no GPU was available).
 
     Raises:
         ValueError: :func:`compile_problem` names a reason it cannot work here.
@@ -175,15 +185,20 @@ def compiled(fn: F, device: torch.device) -> F:
     problem = compile_problem(device)
     if problem is not None:
         raise ValueError(f"compile: {problem}; set compile to false")
+    if device.type == "cpu":
+        warnings.warn(CPU_COMPILE_IS_SLOWER, stacklevel=3)
     # "reduce-overhead" = CUDA graphs: an update is ~100 small kernels, launch-bound on a
     # GPU. On the CPU there is no launch overhead to remove; inductor fuses the
     # element-wise ops instead.
     if device.type == "cuda":
         fast = torch.compile(fn, mode="reduce-overhead", dynamic=False)
     else:
-        # CPU kernels read the thread count when they run, not when they were generated,
-        # so that set_threads() takes effect on a compiled learner too.
-        fast = torch.compile(fn, dynamic=False, options={"cpp.dynamic_threads": True})
+        # Inductor's C++ kernels keep the thread count of their compilation: a later
+        # set_threads() reaches the matmuls (oneDNN) but not the fused element-wise
+        # kernels. Its "cpp.dynamic_threads" option would follow the count, but with torch
+        # 2.13 it halves reductions run on 2 threads (a wrong critic loss; see
+        # tests/test_learner_speed.py), so it is not used.
+        fast = torch.compile(fn, dynamic=False)
     first = [True]
 
     def call(*args: Any, **kwargs: Any) -> Any:
