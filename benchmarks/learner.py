@@ -146,7 +146,21 @@ def main() -> None:
     p.add_argument("--devices", default=default_devices)
     p.add_argument("--buffer", type=int, default=50_000, help="transitions in the sampled replay buffer")
     p.add_argument("--name", default="learner", help="results/NAME.{csv,json,png}")
+    p.add_argument("--replot", action="store_true", help="only redraw the figure from results/NAME.json")
     args = p.parse_args()
+    if args.replot:
+        import json
+
+        saved = json.loads((RESULTS / f"{args.name}.json").read_text())
+        devices = saved["setup"]["devices"].split(",")
+        plot(
+            saved["rows"],
+            devices,
+            RESULTS / f"{args.name}.png",
+            saved["machine"]["cpu"],
+            saved["load_average_per_round"],
+        )
+        return
     devices = args.devices.split(",")
     threads = [int(t) for t in args.threads.split(",")]
     compile_ok = {d: compile_problem(torch.device(d)) is None for d in devices}
@@ -272,7 +286,8 @@ def plot(
         base_ms = next(r["ms_per_update"] for r in sel if r["metrics_every_update"])
         if device == "cpu":
             ax.axhline(2.5, color="k", ls="--", lw=1, label="target: 2.5x baseline on 2 cores")
-            ax.legend(loc="upper left")
+            ax.legend(loc="upper right")
+        ax.set_ylim(0, 1.15 * max(2.6, *y))
         ax.set_xticks(range(len(sel)), labels, rotation=60, ha="right", fontsize=8)
         ax.set_ylabel("updates/s / baseline")
         ax.set_title(

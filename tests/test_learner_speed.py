@@ -115,18 +115,17 @@ def test_bad_precision_from_the_command_line_is_named() -> None:
         from_dict(SACConfig, {"precision": "fp16x"}, prefix="agent.")
 
 
-def test_compile_without_a_cxx_compiler_is_refused_at_construction(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_compile_without_a_cxx_compiler_is_refused_at_construction() -> None:
     import torch._inductor.config as inductor_config
     from torch._inductor.cpp_builder import cpp_compiler_search
 
-    monkeypatch.setattr(inductor_config.cpp, "cxx", ("/nonexistent/c++",))
     cpp_compiler_search.cache_clear()
     try:
-        with pytest.raises(ValueError, match="C\\+\\+ compiler.*set compile to false"):
-            agent("sac", compile=True)
+        with inductor_config.patch({"cpp.cxx": ("/nonexistent/c++",)}):
+            with pytest.raises(ValueError, match="C\\+\\+ compiler.*set compile to false"):
+                agent("sac", compile=True)
     finally:
-        monkeypatch.undo()
-        cpp_compiler_search.cache_clear()
+        cpp_compiler_search.cache_clear()  # the real compiler is found again
 
 
 def test_compile_on_an_unsupported_python_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:

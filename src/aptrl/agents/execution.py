@@ -150,10 +150,8 @@ def compile_problem(device: torch.device) -> str | None:
             from torch._inductor.cpp_builder import get_cpp_compiler
 
             get_cpp_compiler()
-        except Exception:
-            import torch._inductor.config as inductor_config
-
-            return f"torch.compile on the CPU needs a C++ compiler; none of {inductor_config.cpp.cxx} was found"
+        except Exception as exc:
+            return f"torch.compile on the CPU needs a C++ compiler (g++ or $CXX); none was found ({exc!r})"
     elif device.type == "cuda":
         try:
             import triton  # noqa: F401
