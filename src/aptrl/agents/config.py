@@ -61,8 +61,8 @@ class AgentConfig:
     'loop' (tensor by tensor, torch's CPU default), 'auto' (fused on CPU and CUDA)."""
 
     compile: bool = False
-    """torch.compile the losses and their gradients (C++ kernels on the CPU, CUDA graphs on a GPU);
-    the first updates take seconds to compile."""
+    """torch.compile the losses and their gradients (CUDA graphs on a GPU); the first updates take
+    seconds to compile. On a CPU it measured slower than eager (benchmarks/learner.py) and warns."""
 
     prefetch: int = 2
     """Batches a background thread samples from the replay buffer (and moves to the device) ahead of

@@ -164,7 +164,7 @@ def compile_problem(device: torch.device) -> str | None:
 
 CPU_COMPILE_IS_SLOWER = (
     "compile on a CPU learner: benchmarks/learner.py measured compiled SAC updates slower than eager ones "
-    "on an AMX CPU (0.8-0.9x in fp32, 0.6-0.9x in bf16); compile is meant for CUDA learners (CUDA graphs)"
+    "on an AMX CPU (0.8-0.9x in fp32, 0.7-0.9x in bf16); compile is meant for CUDA learners (CUDA graphs)"
 )
 
 
