@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aptrl.processes import alive
+
 
 def cpu_info() -> dict[str, str | bool]:
     model, flags = platform.processor(), ""
@@ -58,13 +60,6 @@ def proc_sample(pid: int) -> tuple[float, int] | None:
     except (FileNotFoundError, ProcessLookupError, StopIteration, PermissionError):
         return None
 
-
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-    except FileNotFoundError:
-        return False
 
 
 def run_pids(run: Path) -> dict[int, str]:

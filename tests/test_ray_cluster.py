@@ -16,35 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from aptrl.processes import alive, descendants
+
 ray = pytest.importorskip("ray")
 
 
-
-def _descendants(root: int) -> set[int]:
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(entry))
-    out, todo = set(), [root]
-    while todo:
-        for c in children.get(todo.pop(), []):
-            if c not in out:
-                out.add(c)
-                todo.append(c)
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-    except FileNotFoundError:
-        return False
 
 
 def _listeners(pids: set[int]) -> list[tuple[str, int]]:
@@ -75,24 +51,24 @@ def test_private_ray_instance_is_local_authenticated_and_dies_with_the_run(tmp_p
             time.sleep(0.2)
         assert (run / "workers.json").exists()
         time.sleep(2)
-        family = _descendants(proc.pid) | {proc.pid}
+        family = descendants(proc.pid) | {proc.pid}
         listening = _listeners(family)
         assert listening, "found no listening socket of the Ray instance"
         # Ray 2.61 listens on every interface (GCS, raylet, workers: "*:PORT") or on the
         # machine's address (its agents) whatever node address it is given, so the token is
         # what guards them (measured with ss -ltnp; the README says so)
         assert not [a for a, _ in listening if a.endswith(":8265")], "the dashboard is on"
-        auth = [p for p in family if _alive(p) and "RAY_AUTH_MODE=token" in _environ(p)]
+        auth = [p for p in family if alive(p) and "RAY_AUTH_MODE=token" in _environ(p)]
         assert auth, "the private instance does not run with RAY_AUTH_MODE=token"
     finally:
-        family = _descendants(proc.pid)
+        family = descendants(proc.pid)
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
     deadline = time.time() + 5.0
-    while time.time() < deadline and [p for p in family if _alive(p)]:
+    while time.time() < deadline and [p for p in family if alive(p)]:
         time.sleep(0.1)
-    left = [p for p in family if _alive(p)]
-    names = [Path(f"/proc/{p}/comm").read_text().strip() for p in left if _alive(p)]
+    left = [p for p in family if alive(p)]
+    names = [Path(f"/proc/{p}/comm").read_text().strip() for p in left if alive(p)]
     for p in left:  # do not leave them to the next test
         try:
             os.kill(p, signal.SIGKILL)

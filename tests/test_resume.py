@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from aptrl.processes import alive
 from aptrl.training.checkpointer import Checkpointer, CheckpointError
 from aptrl.training.trainer import check_compatible
 
@@ -33,13 +34,6 @@ def _cmd(run: Path, verb: str = "train") -> list[str]:
             "--eval.episodes", "1", "--out", str(run)]
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-    except FileNotFoundError:
-        return False
-
 
 def _run_pids(run: Path) -> list[int]:
     info = json.loads((run / "workers.json").read_text())
@@ -51,9 +45,9 @@ def _sigkill_and_check_no_orphans(proc: subprocess.Popen, run: Path) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait(30)
     deadline = time.time() + 5.0  # item 2: nothing of the run alive within 5 s
-    while time.time() < deadline and any(_alive(p) for p in pids):
+    while time.time() < deadline and any(alive(p) for p in pids):
         time.sleep(0.05)
-    assert not [p for p in pids if _alive(p)], "processes of the run outlived its SIGKILLed main process"
+    assert not [p for p in pids if alive(p)], "processes of the run outlived its SIGKILLed main process"
 
 
 def _wait_for(cond, timeout: float, proc: subprocess.Popen) -> None:
@@ -95,7 +89,7 @@ def test_sigkill_at_three_moments_then_resume(tmp_path):
     assert "stopped before its first checkpoint: starting it again" in out
     assert marker.exists()
     time.sleep(5.0)  # PDEATHSIG: the children went with it
-    assert not [q for q in _run_pids(run) if _alive(q)]
+    assert not [q for q in _run_pids(run) if alive(q)]
     state, meta, records = _newest(run)
     assert meta["interactions"] == len(records) > 0
     assert len(list((run / "checkpoints" / "buffer").glob("seg-*.npy"))) == len(meta["segments"]) + 1

@@ -93,7 +93,8 @@ def _start_time(pid: int) -> int | None:
         return None
 
 
-def _descendants(root: int) -> set[int]:
+def descendants(root: int) -> set[int]:
+    """Every live descendant process of ``root`` (read from /proc)."""
     children: dict[int, list[int]] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
@@ -131,7 +132,7 @@ def reap_after(parent_pid: int, interval: float = 0.5) -> None:
                 return
             if not got:  # EOF: the parent is gone
                 break
-        for pid in _descendants(parent_pid) - {me}:
+        for pid in descendants(parent_pid) - {me}:
             start = _start_time(pid)
             if start is not None:
                 seen[pid] = start
@@ -154,3 +155,38 @@ def start_reaper() -> object:
         return None
     code = f"from aptrl.processes import reap_after; reap_after({os.getpid()})"
     return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, start_new_session=True)
+
+
+def alive(pid: int) -> bool:
+    """``pid`` runs (a zombie or a dead process does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+
+
+_fault_passes: dict[tuple[str, str], int] = {}
+
+
+def fault_point(spec: str | None, point: str, sig: int) -> None:
+    """Fault injection for tests, a no-op unless ``spec`` (an environment variable's value,
+    ``point:N:marker``) names ``point``: the N-th time this process passes it, the process
+    that first creates the ``marker`` file (and writes its pid there) sends itself ``sig``
+    (SIGSTOP: a test kills it from outside at that moment; SIGKILL: it dies there)."""
+    if not spec:
+        return
+    name, n, marker = spec.split(":", 2)
+    if name != point:
+        return
+    key = (spec, point)
+    _fault_passes[key] = _fault_passes.get(key, 0) + 1
+    if _fault_passes[key] != int(n):
+        return
+    try:  # once per marker, whichever process gets here first
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return
+    os.write(fd, str(os.getpid()).encode())
+    os.close(fd)
+    os.kill(os.getpid(), sig)

@@ -30,43 +30,19 @@ they start (a replaced worker gets the same objects, so nothing buffered is lost
 from __future__ import annotations
 
 import os
+import signal
 import time
 from typing import Any
 
 import numpy as np
 
+from aptrl.processes import fault_point
 
-def _parse_pause(spec: str | None) -> tuple[str, int, str] | None:
-    """``APTRL_TEST_PAUSE=point:N:marker``: stop this process (SIGSTOP) the N-th time it
-    passes ``point`` (``push``: a row written, its head not yet published; ``weights``: a
-    weight copy taken, not yet validated), once per ``marker`` file (which gets the pid).
-    Lets a test SIGKILL a worker from outside at a deterministic point."""
-    if not spec:
-        return None
-    point, n, marker = spec.split(":", 2)
-    return point, int(n), marker
-
-
-_PAUSE = _parse_pause(os.environ.get("APTRL_TEST_PAUSE"))
-_passes: dict[str, int] = {}
-
-
-def _pause_point(point: str) -> None:
-    assert _PAUSE is not None
-    name, n, marker = _PAUSE
-    if name != point:
-        return
-    _passes[point] = _passes.get(point, 0) + 1
-    if _passes[point] == n:
-        try:  # once per marker, whichever process gets here first
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            return
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
-        import signal
-
-        os.kill(os.getpid(), signal.SIGSTOP)
+# ``APTRL_TEST_PAUSE=point:N:marker`` stops this process (SIGSTOP) the N-th time it passes
+# ``point`` (``push``: a row written, its head not yet published; ``weights``: a weight copy
+# taken, not yet validated), so that a test can SIGKILL a worker from outside at exactly that
+# point (aptrl.processes.fault_point). Read once: the hot paths test a constant.
+_PAUSE = os.environ.get("APTRL_TEST_PAUSE") or None
 
 
 class RowLayout:
@@ -159,7 +135,7 @@ class TransitionRing:
             return False
         self.slots[head % self.capacity] = row
         if _PAUSE is not None:
-            _pause_point("push")
+            fault_point(_PAUSE, "push", signal.SIGSTOP)
         self._head.value = head + 1  # publishes the row
         self._head_local = head + 1
         return True
@@ -243,7 +219,7 @@ class WeightBoard:
             flat = self._weights.copy()
             version = int(self._version.value)
             if _PAUSE is not None:
-                _pause_point("weights")
+                fault_point(_PAUSE, "weights", signal.SIGSTOP)
             if int(self._seq.value) == before:
                 return flat, version
 

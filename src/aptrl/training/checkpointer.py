@@ -26,11 +26,14 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from aptrl.processes import fault_point
 
 FORMAT = 2
 """Version of this layout; a checkpoint of another format is refused."""
@@ -54,30 +57,6 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _test_kill(point: str) -> None:
-    """``APTRL_TEST_KILL=point:N:marker``: SIGKILL this process the N-th time it reaches
-    ``point`` (``segment``: a buffer segment written, its state not yet), once per marker
-    file. For tests that kill a run at a deterministic moment of a checkpoint."""
-    spec = os.environ.get("APTRL_TEST_KILL")
-    if not spec:
-        return
-    name, n, marker = spec.split(":", 2)
-    if name != point:
-        return
-    counts = _test_kill.__dict__.setdefault("counts", {})
-    counts[point] = counts.get(point, 0) + 1
-    if counts[point] == int(n):
-        try:  # once per marker, whichever process gets here first
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            return
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
-        import signal
-
-        os.kill(os.getpid(), signal.SIGKILL)
 
 
 class Checkpointer:
@@ -127,7 +106,8 @@ class Checkpointer:
             _fsync_dir(self.buffer_dir)
             segments.append({"name": name, "start": start, "count": len(new_records), "sha256": _sha256(path),
                              "bytes": path.stat().st_size})
-            _test_kill("segment")
+            # APTRL_TEST_KILL=segment:N:marker: die here (a segment written, its state not yet)
+            fault_point(os.environ.get("APTRL_TEST_KILL"), "segment", signal.SIGKILL)
         version = self.version + 1
         final = self.dir / f"state-{version:06d}"
         tmp_dir = self.dir / f".state-{version:06d}.tmp"
