@@ -574,6 +574,16 @@ def _fitted_clamp_weight(lambda_h: float) -> float:
 
 
 def _check_root(root: RootState) -> None:
+    # fast path (twice per coupled pass): a sum of finite values is finite unless it
+    # overflows, and any non-finite value makes it non-finite; otherwise the checks below
+    # name the culprit (or pass, after an overflow)
+    position, velocity, acceleration = root.position, root.velocity, root.acceleration
+    if (type(position) is np.ndarray and type(velocity) is np.ndarray and type(acceleration) is np.ndarray
+            and position.shape == velocity.shape == acceleration.shape == (2,)
+            and math.isfinite(float(position[0] + position[1] + velocity[0] + velocity[1] + acceleration[0]
+                                    + acceleration[1]) + root.angle + root.angular_velocity
+                              + root.angular_acceleration)):
+        return
     for name in ("position", "velocity", "acceleration"):
         value = getattr(root, name)
         if np.shape(value) != (2,) or not (math.isfinite(value[0]) and math.isfinite(value[1])):
@@ -714,6 +724,15 @@ class BilaminarRay:
             state.step_count,
         )
         self._reactions = state.reactions
+
+    def rewind(self, state: RayState) -> None:
+        """:meth:`set_state` back to the state of the last :meth:`mobility` call, keeping that
+        linearisation as the starting guess of the next :meth:`step` (which otherwise starts
+        from the predictor): a coupled step that is repeated under a corrected load."""
+        lin = self._linearisation
+        self.set_state(state)
+        if lin is not None and lin[3] == self.step_count:
+            self._linearisation = lin
 
     # -- one implicit step -------------------------------------------------------------
 
@@ -869,7 +888,8 @@ class BilaminarRay:
         expected = (self.n_elements + 1, 2)
         if load.shape != expected:
             raise ValueError(f"load must have shape {expected} (nodes, xy), got {load.shape}")
-        if not np.all(np.isfinite(load)):
+        # the sum is finite only if every entry is (an overflow falls through to the exact check)
+        if not math.isfinite(load.sum()) and not np.all(np.isfinite(load)):
             bad = np.flatnonzero(~np.all(np.isfinite(load), axis=1))
             raise ValueError(f"load is not finite at nodes {bad.tolist()}")
         return np.ascontiguousarray(self.weights[:, None] * load)

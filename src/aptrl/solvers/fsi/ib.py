@@ -362,8 +362,10 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
         for c in range(2):
             kx0, kx1, kx2 = kernel[k, c, 0, 0], kernel[k, c, 0, 1], kernel[k, c, 0, 2]
             ky0, ky1, ky2 = kernel[k, c, 1, 0], kernel[k, c, 1, 1], kernel[k, c, 1, 2]
-            for l in range(n):
+            for l in range(k, n):
                 for d in range(2):
+                    if l == k and d < c:
+                        continue  # the lower triangle is the mirror image (below)
                     # correlations p[a - a2 + 2] = sum k[a] l[a2], summed in the order of
                     # the loops over a, a2 (kept in registers)
                     lx0, lx1, lx2 = kernel[l, d, 0, 0], kernel[l, d, 0, 1], kernel[l, d, 0, 2]
@@ -382,6 +384,7 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
                             row += py[q] * R[si + p, sj + q]
                         total += px[p] * row
                     A[2 * k + c, 2 * l + d] = scale * weights[l] * total
+                    A[2 * l + d, 2 * k + c] = scale * weights[k] * total
     return A
 
 
@@ -493,6 +496,7 @@ class StrongCoupling:
         self.assemblies = 0  # how often A was (re)built, for cost accounting
         self._lu: tuple[np.ndarray, np.ndarray] | None = None
         self._lu_key: tuple | None = None
+        self._lu_mobility: np.ndarray | None = None  # the mobility factorised in _lu (None: C = 0)
 
     @property
     def alpha(self) -> float:
@@ -517,7 +521,8 @@ class StrongCoupling:
 
     def solve(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
               u_free: np.ndarray, mobility: np.ndarray | None = None,
-              initial_force: np.ndarray | None = None, dt: float | None = None) -> CouplingResult:
+              initial_force: np.ndarray | None = None, dt: float | None = None,
+              reuse_factorisation: bool = False) -> CouplingResult:
         """Force and end-of-step velocity for the predicted (ghosted) ``u*, v*`` of a step ``dt``
         (default: the fluid's nominal step).
 
@@ -531,6 +536,9 @@ class StrongCoupling:
                 spread into ``u*`` before the first projection, so the iteration only
                 has to find the change of force over the step: with the contraction of
                 ``M`` (~1e-2) that usually meets the tolerance without a correction.
+            reuse_factorisation: the same points, ``dt`` and ``mobility`` array (unchanged)
+                as the last call, whose factorisation of ``M`` is then reused (a chord
+                pass of the structure-fluid Newton iteration); ignored if any differs.
         """
         fluid, poisson, n2 = self.fluid, self.fluid.poisson, 2 * markers.size
         dt = fluid.dt if dt is None else float(dt)
@@ -556,13 +564,15 @@ class StrongCoupling:
         fluid_matrix = self.fluid_matrix(markers, dt)
         # a prescribed motion (C = 0) with an unchanged A and dt has the same M as the last step
         key = (self.assemblies, dt)
-        if mobility is None and self._lu_key == key and self._lu is not None:
+        same = self._lu is not None and self._lu_key == key and mobility is self._lu_mobility
+        if same and (mobility is None or reuse_factorisation):
+            assert self._lu is not None
             lu = self._lu
         else:
             M = fluid_matrix + C
             M.flat[::n2 + 1] += alpha
             lu = _getrf(M)
-            self._lu, self._lu_key = lu, (key if mobility is None else None)
+            self._lu, self._lu_key, self._lu_mobility = lu, key, mobility
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
@@ -572,7 +582,7 @@ class StrongCoupling:
             du, dv = markers.spread_patch(increment.reshape(-1, 2), scale)
             div = np.empty((xs.stop - xs.start, ys.stop - ys.start))
             _divergence(du, dv, fluid.inv_dx[xs], fluid.inv_dy[ys], div)
-            phi_hat += poisson.solve_spectral(div, (xs, ys))
+            poisson.add_solve_spectral_box(div, (xs, ys), phi_hat)
             u[u_patch] += du
             v[v_patch] += dv
             body = target - C @ force

@@ -218,6 +218,41 @@ def _thomas(b: np.ndarray, lower: np.ndarray, upper: np.ndarray, inv: np.ndarray
     return out
 
 
+@numba.njit(cache=True)
+def _thomas_block_add(block: np.ndarray, start: int, lower: np.ndarray, upper: np.ndarray,
+                      inv: np.ndarray, acc: np.ndarray) -> None:  # pragma: no cover
+    """``acc += x`` for the tridiagonal systems of :func:`_thomas` (one field, lines along axis
+    0 of ``acc`` ``(n_line, n_mode)``) whose right-hand side is ``block`` on the lines
+    ``start, start + 1, ...`` and zero elsewhere.
+
+    The same operations as :func:`_thomas` on the zero-padded right-hand side, in the same
+    order (bit for bit, up to the sign of zeros): the forward sweep is zero before the block,
+    so it starts there, and no padded copy, solution array or sum is formed on the grid.
+    """
+    n, m = acc.shape
+    nb = block.shape[0]
+    out = np.zeros((n, m))
+    for j in range(start, n):
+        a = lower[j] if j > 0 else 0.0
+        if j < start + nb:
+            b = block[j - start]
+            if j == 0:
+                for k in range(m):
+                    out[0, k] = b[k] * inv[0, k]
+            else:
+                for k in range(m):
+                    out[j, k] = (b[k] - a * out[j - 1, k]) * inv[j, k]
+        else:
+            for k in range(m):
+                out[j, k] = (0.0 - a * out[j - 1, k]) * inv[j, k]
+    for k in range(m):
+        acc[n - 1, k] += out[n - 1, k]
+    for j in range(n - 2, -1, -1):
+        for k in range(m):
+            out[j, k] -= upper[j, k] * out[j + 1, k]
+            acc[j, k] += out[j, k]
+
+
 class _LineSolver:
     """Exact solves of ``(A + lam[k] I) x = b`` along one direction, one system per mode ``k``.
 
@@ -254,6 +289,15 @@ class _LineSolver:
             zero = np.abs(d.eigenvalues) < 1e-10 * scale
             ilam = np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, d.eigenvalues))
             self.pseudo_inverse = (d.backward_matrix * ilam[None, :]) @ d.forward_matrix
+
+    def add_block_solution(self, block: np.ndarray, start: int, acc: np.ndarray) -> bool:
+        """``acc += solve(b, -2)`` for the 2-D ``b`` that is ``block`` on the lines
+        ``start:start + len(block)`` along axis 0 and zero elsewhere; False (nothing done)
+        where this shortcut does not apply (singular modes), for the caller to solve in full."""
+        if self.pseudo_inverse is not None:
+            return False
+        _thomas_block_add(block, start, self.lower, self.upper, self.inv, acc)
+        return True
 
     def solve(self, b: np.ndarray, line_axis: int) -> np.ndarray:
         """Solve along ``line_axis`` (-2 or -1) of ``b`` ``(..., nx, ny)``; modes along the other."""
@@ -361,6 +405,18 @@ class PoissonSolver:
         hat = self._y.forward(self._x.forward(rhs, -2), -1)
         hat *= self._inverse_eigenvalues
         return hat
+
+    def add_solve_spectral_box(self, rhs: np.ndarray, box: tuple[slice, slice], phi_hat: np.ndarray) -> None:
+        """``phi_hat += solve_spectral(rhs, box)`` (a 2-D ``phi_hat``), without forming the
+        zero-padded right-hand side or the full solution where the lines run along x (the
+        coupling's corrections, one per iteration)."""
+        xs, ys = box
+        if (self.line_axis == 0 and self._spectral.transform is None and phi_hat.ndim == 2
+                and xs.step in (None, 1)):
+            block = np.ascontiguousarray(rhs @ self._spectral.F[:, ys].T)
+            if self._lines.add_block_solution(block, xs.indices(self.grid.shape[0])[0], phi_hat):
+                return
+        phi_hat += self.solve_spectral(rhs, box)
 
     def synthesise(self, phi_hat: np.ndarray) -> np.ndarray:
         """``phi`` from the coefficients of :meth:`solve_spectral`."""

@@ -397,15 +397,25 @@ class FinRaySimulation:
         start, load_ref = ray.get_state(), self._load + ratio * (self._load - self._previous_load)
         try:
             for coupling_pass in range(1, c.max_coupling_passes + 1):
-                u_free, mobility = ray.mobility(dt, root, epsilon, load_ref=load_ref)
+                # the second pass is a chord step: the first pass's mobility (and so its
+                # factorised coupling matrix) with the free velocity that makes the linear
+                # model exact at the new load, taken from the nonlinear step just done; the
+                # slip test below is unchanged, so it only saves the relinearisation
+                chord = coupling_pass == 2
+                if not chord:
+                    u_free, mobility = ray.mobility(dt, root, epsilon, load_ref=load_ref)
                 result = self.coupling.solve(u_star, v_star, markers, u_free, mobility,
-                                             initial_force=-load_ref, dt=dt)
+                                             initial_force=-load_ref, dt=dt, reuse_factorisation=chord)
                 ray.step(dt, root, epsilon, -result.force)  # load: the fluid on the ray
                 slip = float(np.max(np.abs(ray.velocities - result.body_velocity)))
                 if slip <= c.slip_tolerance or coupling_pass == c.max_coupling_passes:
                     return result, coupling_pass, slip
-                ray.set_state(start)  # relinearise about the new load
                 load_ref = -result.force
+                if coupling_pass == 1:
+                    u_free = ray.velocities - (mobility @ load_ref.ravel()).reshape(-1, 2)
+                    ray.rewind(start)
+                else:
+                    ray.set_state(start)  # relinearise about the new load
         except CouplingNotConverged as error:
             raise SimulationDiverged(self.step_index, "coupling_residual", error.residual,
                                      c.coupling_tolerance, detail=error.cause) from error
