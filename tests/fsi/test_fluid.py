@@ -109,6 +109,21 @@ def test_free_stream_preserved_exactly(grid_name):
     assert np.all(fluid.pressure == 0.0)
 
 
+@pytest.mark.parametrize("x_sides", [("velocity", "outlet"), ("velocity", "velocity")])
+def test_compiled_ghost_fill_equals_the_slice_assignments(x_sides):
+    """The compiled ghost fill (inflow, outlet and wall sides) writes what the slice
+    assignments write, corners included, bit for bit."""
+    grid = Grid.stretched(0.1, (-2.0, 3.0), (-1.5, 1.5), (-0.5, 1.0), (-0.5, 0.5), 1.3)
+    fluid = FluidSolver(grid, 1e-3, 1e-3, FlowBoundaries(x=x_sides, velocity=(0.3, -0.2)), check=False)
+    rng = np.random.default_rng(3)
+    u, v = rng.standard_normal(fluid.state.u.shape), rng.standard_normal(fluid.state.v.shape)
+    u1, v1, u2, v2 = u.copy(), v.copy(), u.copy(), v.copy()
+    fluid.fill_ghosts(u1, v1)
+    fluid._fill_ghosts_by_slices(u2, v2)
+    assert np.array_equal(u1, u2) and np.array_equal(v1, v2)
+    assert not np.array_equal(u1, u)  # the ghosts were written
+
+
 # -- stability envelope ----------------------------------------------------------------------------
 def _ab2_growth(cfl: float, d: float) -> float:
     """Largest amplification factor of AB2 with the third-order upwind-biased fluxes and the

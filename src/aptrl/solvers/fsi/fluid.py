@@ -232,6 +232,26 @@ def _momentum_rhs(u, v, xu, xv, yu, yv, inverse, nu, ru, rv, iu0, iu1, jv0, jv1)
 
 
 @numba.njit(cache=True)
+def _fill_ghosts(u, v, U, V, nx, ny, outlet):  # pragma: no cover
+    """:meth:`FluidSolver.fill_ghosts` for inflow/wall sides (not periodic), 2-D fields: the
+    x sides first, then the y sides over the whole x range, so the corners follow."""
+    for k in range(1, G + 1):
+        for j in range(u.shape[1]):
+            u[G - k, j] = u[G + k, j]  # even (d u_n/d x = 0)
+            u[G + nx + k, j] = u[G + nx, j] if outlet else u[G + nx - k, j]
+        for j in range(v.shape[1]):
+            v[G - k, j] = 2.0 * V - v[G + k - 1, j]
+            v[G + nx - 1 + k, j] = v[G + nx - 1, j] if outlet else 2.0 * V - v[G + nx - k, j]
+    for k in range(1, G + 1):
+        for i in range(u.shape[0]):
+            u[i, G - k] = 2.0 * U - u[i, G + k - 1]
+            u[i, G + ny - 1 + k] = 2.0 * U - u[i, G + ny - k]
+        for i in range(v.shape[0]):
+            v[i, G - k] = v[i, G + k]
+            v[i, G + ny + k] = v[i, G + ny - k]
+
+
+@numba.njit(cache=True)
 def _advance(out, start, rhs, previous, dt, c_new, c_old):
     """``out = start + dt (c_new rhs + c_old previous)`` on the physical nodes (ghosted arrays)."""
     for i in range(rhs.shape[0]):
@@ -422,6 +442,17 @@ class FluidSolver:
 
     def fill_ghosts(self, u: np.ndarray, v: np.ndarray) -> None:
         """Ghost layers of both components from the boundary conditions (in place)."""
+        if u.ndim == 2 and v.ndim == 2 and self.bc.x[0] != "periodic" and self.bc.y[0] != "periodic":
+            # the same copies in one compiled call (once per step: a dozen slice
+            # assignments cost more than the copying)
+            U, V = self.bc.velocity
+            nx, ny = self.grid.shape
+            _fill_ghosts(u, v, float(U), float(V), nx, ny, self.bc.x[1] == "outlet")
+        else:
+            self._fill_ghosts_by_slices(u, v)
+
+    def _fill_ghosts_by_slices(self, u: np.ndarray, v: np.ndarray) -> None:
+        """:meth:`fill_ghosts` by slice assignments (every side kind)."""
         U, V = self.bc.velocity
         nx, ny = self.grid.shape
         # x direction: u faces 0..nx at G..G+nx, v cells 0..nx-1 at G..G+nx-1
