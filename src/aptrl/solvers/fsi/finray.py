@@ -532,13 +532,19 @@ def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
     ex, ey = np.cos(theta), np.sin(theta)
     lu = tangent.copy()
     piv = _lu_factor(lu)
-    # x = K^{-1} J^T W; column (i, c) of J^T W is h ds_i n_j[c] for the elements j < i.
+    # x = K^{-1} J^T W; column (i, c) of J^T W is h ds_i n_j[c] for the elements j < i, so
+    # column (i, c) of x is h ds_i times the prefix sum over j < i of K^{-1}[:, j] n_j[c]:
+    # K^{-1} (n columns) and the prefix sums cost half the solves with J^T W (2n + 2 columns)
+    inverse = np.eye(n)
+    _lu_solve_many(lu, piv, inverse)
     x = np.zeros((n, m))
-    for j in range(n):
-        for i in range(j + 1, n + 1):
-            x[j, 2 * i] = -h * weights[i] * ey[j]
-            x[j, 2 * i + 1] = h * weights[i] * ex[j]
-    _lu_solve_many(lu, piv, x)
+    for r in range(n):
+        sum_x = sum_y = 0.0
+        for i in range(1, n + 1):
+            sum_x += inverse[r, i - 1] * ex[i - 1]
+            sum_y += inverse[r, i - 1] * ey[i - 1]
+            x[r, 2 * i] = -h * weights[i] * sum_y
+            x[r, 2 * i + 1] = h * weights[i] * sum_x
     # C = J' x: node i's row is the sum over the elements j < i of h (c_v n_j - omega_j e_j) x_j.
     coupling = np.zeros((m, m))
     for j in range(n):

@@ -85,6 +85,7 @@ it allows is ``alpha |F|``: ~1e-7 m/s for the ray's loads in a developed flow,
 from __future__ import annotations
 
 import functools
+import math
 import weakref
 from dataclasses import dataclass
 
@@ -171,11 +172,25 @@ def _cells_from_first_face(x: np.ndarray, faces: np.ndarray, h: float, fits: np.
     """Position of ``x`` in cells from the first face, where the kernel sees uniform
     cells of size ``h``: within 3 cells of every point the spacing must be ``h``
     (``fits``, from :func:`_kernel_fits`)."""
-    cell = np.searchsorted(faces, x, side="right") - 1
-    if cell.min() < 0 or cell.max() >= fits.size or not fits[cell].all():
+    out = np.empty(x.size)
+    if not _cells_in_fitting_core(np.ascontiguousarray(x, dtype=float), faces, float(h), fits, out):
         raise ValueError("immersed points must lie at least 3 uniform cells inside the "
                          "domain (the uniform core of a stretched grid)")
-    return cell + (x - faces[cell]) / h
+    return out
+
+
+@numba.njit(cache=True)
+def _cells_in_fitting_core(x, faces, h, fits, out):  # pragma: no cover
+    """``out = cell + (x - faces[cell]) / h`` (``cell`` the cell holding ``x``, right-closed
+    faces); False where a point's cell is outside the grid or not in ``fits``. One compiled
+    call per axis and step instead of a handful of array operations."""
+    cells = np.searchsorted(faces, x, side="right") - 1
+    for k in range(x.size):
+        cell = cells[k]
+        if cell < 0 or cell >= fits.size or not fits[cell]:
+            return False
+        out[k] = cell + (x[k] - faces[cell]) / h
+    return True
 
 
 @numba.njit(cache=True)
@@ -259,7 +274,8 @@ class Markers:
     def build(cls, grid: Grid, points: np.ndarray, weights: np.ndarray) -> Markers:
         points = np.asarray(points, dtype=float)
         n = points.shape[0]
-        if not np.all(np.isfinite(points)):
+        # a sum is finite only if every entry is (an overflow falls through to the exact check)
+        if not math.isfinite(points.sum()) and not np.all(np.isfinite(points)):
             raise ValueError("immersed points must be finite")
         fits_x, fits_y = _kernel_fits(grid)
         a = _cells_from_first_face(points[:, 0], grid.xf, grid.core_spacing[0], fits_x)
