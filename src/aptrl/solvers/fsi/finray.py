@@ -498,6 +498,40 @@ def _newton(
 
 
 @njit(cache=True, error_model="numpy")
+def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2,
+                beta_dt2, c_v, c_a, predict, guess, h, mass, force, root_acc, c_bend, c_clamp,
+                shear_h, d, beta, offset, tol, max_iter):
+    """Generalized-alpha step around :func:`_newton` (``BilaminarRay._solve_step``): the
+    affine parts aux_0, omega_0, acc_0, the predictor (``predict``: second-order Taylor
+    step, else ``guess``), Newton, and theta, omega, acc, aux at t + dt.
+
+    Returns (theta, omega, acc, aux, iterations, last correction norm).
+    """
+    n = theta_n.size
+    aux_0 = np.empty(n)
+    omega_0 = np.empty(n)
+    acc_0 = np.empty(n)
+    start = np.empty(n)
+    for i in range(n):
+        aux_0[i] = -omega_n[i] / beta_dt - aux_ratio * aux_n[i]
+        omega_0[i] = omega_n[i] + dt * ((1.0 - gamma) * aux_n[i] + gamma * aux_0[i])
+        acc_0[i] = ((1.0 - am) * aux_0[i] + am * aux_n[i] - af * acc_n[i]) / (1.0 - af)
+        start[i] = dt * omega_n[i] + half_dt2 * acc_n[i] if predict else guess[i]
+    increment, iterations, norm = _newton(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc,
+                                          c_bend, c_clamp, shear_h, d, beta, offset, start, tol, max_iter)
+    theta = np.empty(n)
+    omega = np.empty(n)
+    acc = np.empty(n)
+    aux = np.empty(n)
+    for i in range(n):
+        theta[i] = theta_n[i] + increment[i]
+        omega[i] = omega_0[i] + c_v * increment[i]
+        acc[i] = acc_0[i] + c_a * increment[i]
+        aux[i] = aux_0[i] + increment[i] / beta_dt2
+    return theta, omega, acc, aux, iterations, norm
+
+
+@njit(cache=True, error_model="numpy")
 def _node_kinematics(theta, omega, acc, h, root_pos, root_vel, root_acc):
     """Node positions, velocities, accelerations (n+1, 2) by cumulative sums from the root."""
     n = theta.size
@@ -948,44 +982,21 @@ class BilaminarRay:
         theta_n, omega_n, acc_n, aux_n = self.angles, self.angular_velocities, self._acc, self._aux
         # Everything at t + dt is affine in the increment x = theta_{n+1} - theta_n:
         # aux = x / (beta dt^2) + aux_0, omega = c_v x + omega_0, acc = c_a x + acc_0.
-        aux_0 = -omega_n / (beta_n * dt) - (0.5 - beta_n) / beta_n * aux_n
-        omega_0 = omega_n + dt * ((1.0 - gamma) * aux_n + gamma * aux_0)
-        acc_0 = ((1.0 - am) * aux_0 + am * aux_n - af * acc_n) / (1.0 - af)
+        # The scalars here, the arrays in one compiled call (_alpha_step: the same operations).
         c_v = gamma / (beta_n * dt)
         c_a = (1.0 - am) / ((1.0 - af) * beta_n * dt**2)
-        if guess is None:  # predictor: second-order Taylor step
-            guess = dt * omega_n + 0.5 * dt**2 * acc_n
         root_acc = np.asarray(root.acceleration, dtype=float)
-        increment, iterations, norm = _newton(
-            theta_n,
-            omega_0,
-            acc_0,
-            c_v,
-            c_a,
-            self.element_length,
-            self._mass,
-            force,
-            root_acc,
-            self._c_bend,
-            self._c_clamp,
-            self._shear_h,
-            self._d,
-            float(root.angle),
-            offset,
-            guess,
-            self.newton_tol,
-            self.max_newton_iterations,
-        )
+        theta, omega, acc, aux, iterations, norm = _alpha_step(
+            theta_n, omega_n, acc_n, aux_n, dt, beta_n * dt, (0.5 - beta_n) / beta_n, gamma, am, af,
+            0.5 * dt**2, beta_n * dt**2, c_v, c_a, guess is None, theta_n if guess is None else guess,
+            self.element_length, self._mass, force, root_acc, self._c_bend, self._c_clamp, self._shear_h,
+            self._d, float(root.angle), offset, self.newton_tol, self.max_newton_iterations)
         if not norm <= self.newton_tol:
             raise StructureDivergedError(
                 f"structure step {self.step_count + 1} (t={self.time + dt:.6g} s, dt={dt:g} s): "
                 f"Newton correction of the element angles |dtheta|={norm:.3g} rad after "
                 f"{iterations} iterations (tol {self.newton_tol:g})"
             )
-        theta = theta_n + increment
-        omega = omega_0 + c_v * increment
-        acc = acc_0 + c_a * increment
-        aux = aux_0 + increment / (beta_n * dt**2)
         tangent = None
         if want_tangent:
             _, tangent, _ = self._assemble(theta, omega, acc, c_v, c_a, force, root, offset)
