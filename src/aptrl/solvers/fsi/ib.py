@@ -465,6 +465,19 @@ class CouplingResult:
     iterations: int
 
 
+@numba.njit(cache=True)
+def _preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
+    """``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step) in one pass, the
+    operations of ``(dt * A_1 + C)`` and then ``M_ii += alpha``."""
+    n = unit_matrix.shape[0]
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = dt * unit_matrix[i, j] + C[i, j]
+        M[i, i] += alpha
+    return M
+
+
 def _getrf(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """LU factors of ``M`` (overwritten), LAPACK directly: scipy's ``lu_factor`` wrapper costs
     as much as the factorisation of the 82 x 82 coupling matrix."""
@@ -522,6 +535,12 @@ class StrongCoupling:
     def fluid_matrix(self, markers: Markers, dt: float | None = None) -> np.ndarray:
         """``A`` for ``markers`` and step ``dt`` (default: nominal), reused while the points
         stay within ``refresh_distance`` (``A`` is linear in ``dt``: stored per unit step)."""
+        self._assemble(markers)
+        assert self._fluid_matrix is not None  # assembled above on the first call
+        return (self.fluid.dt if dt is None else dt) * self._fluid_matrix
+
+    def _assemble(self, markers: Markers) -> None:
+        """``A`` per unit step for ``markers`` unless the stored one is within ``refresh_distance``."""
         ref = self._reference_points
         dx, _ = markers.grid.core_spacing
         if (ref is None or ref.shape != markers.points.shape
@@ -532,8 +551,6 @@ class StrongCoupling:
                 self._fluid_matrix = self._green.fluid_matrix(markers, 1.0)
             self._reference_points = markers.points.copy()
             self.assemblies += 1
-        assert self._fluid_matrix is not None  # assembled above on the first call
-        return (self.fluid.dt if dt is None else dt) * self._fluid_matrix
 
     def solve(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
               u_free: np.ndarray, mobility: np.ndarray | None = None,
@@ -577,7 +594,8 @@ class StrongCoupling:
 
         C = np.zeros((n2, n2)) if mobility is None else mobility
         alpha = self.alpha_per_dt * dt
-        fluid_matrix = self.fluid_matrix(markers, dt)
+        self._assemble(markers)
+        assert self._fluid_matrix is not None  # assembled above
         # a prescribed motion (C = 0) with an unchanged A and dt has the same M as the last step
         key = (self.assemblies, dt)
         same = self._lu is not None and self._lu_key == key and mobility is self._lu_mobility
@@ -585,9 +603,7 @@ class StrongCoupling:
             assert self._lu is not None
             lu = self._lu
         else:
-            M = fluid_matrix + C
-            M.flat[::n2 + 1] += alpha
-            lu = _getrf(M)
+            lu = _getrf(_preconditioner(self._fluid_matrix, dt, C, alpha))
             self._lu, self._lu_key, self._lu_mobility = lu, key, mobility
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - at_points()
