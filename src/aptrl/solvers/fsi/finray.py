@@ -498,12 +498,36 @@ def _newton(
 
 
 @njit(cache=True, error_model="numpy")
+def _newton_chord(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc, c_bend, c_clamp, shear_h,
+                  d, beta, offset, increment, tol, max_iter, lu, piv):
+    """:func:`_newton` with the fixed tangent factors ``lu, piv`` (linear convergence at the
+    rate of the tangent's change; the same stopping test)."""
+    increment = increment.copy()
+    norm = np.inf
+    for it in range(max_iter):
+        theta = theta_n + increment
+        residual, _, _ = _residual_and_tangent(theta, omega_0 + c_v * increment, acc_0 + c_a * increment,
+                                               c_v, c_a, h, mass, force, root_acc, c_bend, c_clamp,
+                                               shear_h, d, beta, offset)
+        correction = _lu_solve(lu, piv, residual)
+        increment -= correction
+        norm = np.max(np.abs(correction))
+        if not np.isfinite(norm):
+            return increment, it + 1, np.inf
+        if norm <= tol:
+            return increment, it + 1, norm
+    return increment, max_iter, norm
+
+
+@njit(cache=True, error_model="numpy")
 def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2,
-                beta_dt2, c_v, c_a, predict, guess, h, mass, force, root_acc, c_bend, c_clamp,
-                shear_h, d, beta, offset, tol, max_iter):
+                beta_dt2, c_v, c_a, predict, guess, chord, lu, piv, h, mass, force, root_acc, c_bend,
+                c_clamp, shear_h, d, beta, offset, tol, max_iter):
     """Generalized-alpha step around :func:`_newton` (``BilaminarRay._solve_step``): the
     affine parts aux_0, omega_0, acc_0, the predictor (``predict``: second-order Taylor
-    step, else ``guess``), Newton, and theta, omega, acc, aux at t + dt.
+    step, else ``guess``), Newton, and theta, omega, acc, aux at t + dt. With ``chord``,
+    Newton first keeps the factors ``lu, piv`` of a nearby tangent (at most 6 corrections;
+    full Newton from the same start if that does not converge).
 
     Returns (theta, omega, acc, aux, iterations, last correction norm).
     """
@@ -517,8 +541,14 @@ def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, a
         omega_0[i] = omega_n[i] + dt * ((1.0 - gamma) * aux_n[i] + gamma * aux_0[i])
         acc_0[i] = ((1.0 - am) * aux_0[i] + am * aux_n[i] - af * acc_n[i]) / (1.0 - af)
         start[i] = dt * omega_n[i] + half_dt2 * acc_n[i] if predict else guess[i]
-    increment, iterations, norm = _newton(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc,
-                                          c_bend, c_clamp, shear_h, d, beta, offset, start, tol, max_iter)
+    norm = np.inf
+    if chord:
+        increment, iterations, norm = _newton_chord(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force,
+                                                    root_acc, c_bend, c_clamp, shear_h, d, beta, offset,
+                                                    start, tol, min(6, max_iter), lu, piv)
+    if not norm <= tol:
+        increment, iterations, norm = _newton(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc,
+                                              c_bend, c_clamp, shear_h, d, beta, offset, start, tol, max_iter)
     theta = np.empty(n)
     omega = np.empty(n)
     acc = np.empty(n)
@@ -559,7 +589,7 @@ def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
     J^T W maps a unit load at node i to the generalized force h n_j ds_i on every element
     j before i; J' maps dtheta_j to the velocity change h (c_v n_j - omega_j e_j) of
     every node beyond j, so both are prefix/suffix structures and C costs O(n^2) after
-    the solve.
+    the solve. Also returns the LU factors of K (for the chord Newton of a nearby step).
     """
     n = theta.size
     m = 2 * (n + 1)
@@ -589,7 +619,7 @@ def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
         for c in range(m):
             row_x[c] = above_x[c] + dvx * xj[c]
             row_y[c] = above_y[c] + dvy * xj[c]
-    return coupling, x
+    return coupling, x, lu, piv
 
 
 # ---------------------------------------------------------------------------------------
@@ -705,6 +735,7 @@ class BilaminarRay:
         # Start as the straight ray at rest on a fixed root, so a new instance is usable at once.
         #: (dt, root, offset, step_count, angles, d angles / d load, load) of the last mobility()
         self._linearisation: tuple | None = None
+        self._no_lu, self._no_piv = np.zeros((1, 1)), np.zeros(1, dtype=np.int64)  # "no factors" for _alpha_step
         self.reset(RootState.at_rest())
 
     # -- state -----------------------------------------------------------------------
@@ -786,7 +817,10 @@ class BilaminarRay:
         """
         dt, offset, force = self._check_step_input(dt, root, epsilon, load)
         guess = self._linear_guess(dt, root, offset, np.asarray(load, dtype=float))
-        theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False, guess)
+        # from the linearisation's guess, Newton keeps its tangent's factors (a chord
+        # iteration: the load, and so the tangent, differ little; same tolerance)
+        factors = None if guess is None or self._linearisation is None else self._linearisation[7:9]
+        theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False, guess, factors)
         self._set(
             theta,
             omega,
@@ -825,11 +859,12 @@ class BilaminarRay:
         dt, offset, force = self._check_step_input(dt, root, epsilon, load_ref)
         theta, omega, _, _, tangent = self._solve_step(dt, root, offset, force, True)
         c_v = self._gamma / (self._beta_n * dt)
-        coupling, angles_per_load = _mobility_matrix(theta, omega, c_v, self.element_length, self.weights, tangent)
+        coupling, angles_per_load, lu, piv = _mobility_matrix(theta, omega, c_v, self.element_length,
+                                                              self.weights, tangent)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
         self._linearisation = (dt, root, offset, int(self.step_count), theta, angles_per_load,
-                               np.array(load_ref, dtype=float))
+                               np.array(load_ref, dtype=float), lu, piv)
         _, velocities, _ = self._kinematics(theta, omega, np.zeros_like(theta), root)
         u_free = velocities - (coupling @ np.asarray(load_ref, dtype=float).ravel()).reshape(-1, 2)
         return u_free, coupling
@@ -966,11 +1001,11 @@ class BilaminarRay:
         lin = self._linearisation
         if lin is None or lin[0] != dt or lin[1] is not root or lin[2] != offset or lin[3] != self.step_count:
             return None
-        _, _, _, _, theta, angles_per_load, load_ref = lin
+        _, _, _, _, theta, angles_per_load, load_ref, _, _ = lin
         return theta - self.angles + angles_per_load @ (load - load_ref).ravel()
 
     def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_tangent: bool,
-                    guess: np.ndarray | None = None):
+                    guess: np.ndarray | None = None, factors: tuple | None = None):
         """Generalized-alpha predictor and Newton solve of R(theta_{n+1}) = 0.
 
         Post-condition: (theta, omega, acc, aux, tangent) at t + dt with acc the true
@@ -989,6 +1024,7 @@ class BilaminarRay:
         theta, omega, acc, aux, iterations, norm = _alpha_step(
             theta_n, omega_n, acc_n, aux_n, dt, beta_n * dt, (0.5 - beta_n) / beta_n, gamma, am, af,
             0.5 * dt**2, beta_n * dt**2, c_v, c_a, guess is None, theta_n if guess is None else guess,
+            factors is not None, *(factors if factors is not None else (self._no_lu, self._no_piv)),
             self.element_length, self._mass, force, root_acc, self._c_bend, self._c_clamp, self._shear_h,
             self._d, float(root.angle), offset, self.newton_tol, self.max_newton_iterations)
         if not norm <= self.newton_tol:
