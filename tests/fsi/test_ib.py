@@ -155,3 +155,29 @@ def test_mobility_couples_a_light_free_body():
     body_momentum_lost = np.sum(mass * (0.01 - moving) * weights)
     impulse_given = np.sum(result.force[:, 1] * weights) * fluid.dt
     assert impulse_given == pytest.approx(body_momentum_lost, rel=1e-9)
+
+
+def test_factorisation_is_reused_only_for_the_same_mobility():
+    """``reuse_factorisation`` (the simulation's chord pass) keeps the LU of ``M`` only for the
+    very mobility array it was formed with: with another mobility the matrix is formed again,
+    so the result equals a fresh solve's; with the same one it equals it too (same ``M``)."""
+    fluid = FluidSolver(Grid.uniform(48, 48, (-L, L), (-L, L)), 1e-6, 5e-4,
+                        FlowBoundaries(("velocity", "velocity"), velocity=(0.0, 0.0)))
+    points, weights = plate(0.0, 11, (-L / 2, 0.0))
+    markers = Markers.build(fluid.grid, points, weights)
+    light, heavy = (fluid.dt / m * np.eye(2 * markers.size) for m in (0.4, 4.0))
+    kick = np.tile([0.0, 0.01], (markers.size, 1))
+    u, v = fluid.predict()
+
+    def solve(C, reuse, coupling=None):
+        coupling = coupling or StrongCoupling(fluid, tolerance=1e-9)
+        return coupling, coupling.solve(u, v, markers, kick, C, reuse_factorisation=reuse).force
+
+    coupling, _ = solve(light, False)
+    _, fresh_heavy = solve(heavy, False)
+    _, reused_heavy = solve(heavy, True, coupling)  # another mobility: formed again
+    assert np.array_equal(reused_heavy, fresh_heavy)
+    coupling, fresh_light = solve(light, False)
+    assert coupling._lu_mobility is light
+    _, reused_light = solve(light, True, coupling)
+    assert np.array_equal(reused_light, fresh_light)
