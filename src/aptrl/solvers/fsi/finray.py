@@ -498,6 +498,70 @@ def _newton(
 
 
 @njit(cache=True, error_model="numpy")
+def _newton_chord(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc, c_bend, c_clamp, shear_h,
+                  d, beta, offset, increment, tol, max_iter, lu, piv):
+    """:func:`_newton` with the fixed tangent factors ``lu, piv`` (linear convergence at the
+    rate of the tangent's change; the same stopping test)."""
+    increment = increment.copy()
+    norm = np.inf
+    for it in range(max_iter):
+        theta = theta_n + increment
+        residual, _, _ = _residual_and_tangent(theta, omega_0 + c_v * increment, acc_0 + c_a * increment,
+                                               c_v, c_a, h, mass, force, root_acc, c_bend, c_clamp,
+                                               shear_h, d, beta, offset)
+        correction = _lu_solve(lu, piv, residual)
+        increment -= correction
+        norm = np.max(np.abs(correction))
+        if not np.isfinite(norm):
+            return increment, it + 1, np.inf
+        if norm <= tol:
+            return increment, it + 1, norm
+    return increment, max_iter, norm
+
+
+@njit(cache=True, error_model="numpy")
+def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2,
+                beta_dt2, c_v, c_a, predict, guess, chord, lu, piv, h, mass, force, root_acc, c_bend,
+                c_clamp, shear_h, d, beta, offset, tol, max_iter):
+    """Generalized-alpha step around :func:`_newton` (``BilaminarRay._solve_step``): the
+    affine parts aux_0, omega_0, acc_0, the predictor (``predict``: second-order Taylor
+    step, else ``guess``), Newton, and theta, omega, acc, aux at t + dt. With ``chord``,
+    Newton first keeps the factors ``lu, piv`` of a nearby tangent (at most 6 corrections;
+    full Newton from the same start if that does not converge).
+
+    Returns (theta, omega, acc, aux, iterations, last correction norm).
+    """
+    n = theta_n.size
+    aux_0 = np.empty(n)
+    omega_0 = np.empty(n)
+    acc_0 = np.empty(n)
+    start = np.empty(n)
+    for i in range(n):
+        aux_0[i] = -omega_n[i] / beta_dt - aux_ratio * aux_n[i]
+        omega_0[i] = omega_n[i] + dt * ((1.0 - gamma) * aux_n[i] + gamma * aux_0[i])
+        acc_0[i] = ((1.0 - am) * aux_0[i] + am * aux_n[i] - af * acc_n[i]) / (1.0 - af)
+        start[i] = dt * omega_n[i] + half_dt2 * acc_n[i] if predict else guess[i]
+    norm = np.inf
+    if chord:
+        increment, iterations, norm = _newton_chord(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force,
+                                                    root_acc, c_bend, c_clamp, shear_h, d, beta, offset,
+                                                    start, tol, min(6, max_iter), lu, piv)
+    if not norm <= tol:
+        increment, iterations, norm = _newton(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc,
+                                              c_bend, c_clamp, shear_h, d, beta, offset, start, tol, max_iter)
+    theta = np.empty(n)
+    omega = np.empty(n)
+    acc = np.empty(n)
+    aux = np.empty(n)
+    for i in range(n):
+        theta[i] = theta_n[i] + increment[i]
+        omega[i] = omega_0[i] + c_v * increment[i]
+        acc[i] = acc_0[i] + c_a * increment[i]
+        aux[i] = aux_0[i] + increment[i] / beta_dt2
+    return theta, omega, acc, aux, iterations, norm
+
+
+@njit(cache=True, error_model="numpy")
 def _node_kinematics(theta, omega, acc, h, root_pos, root_vel, root_acc):
     """Node positions, velocities, accelerations (n+1, 2) by cumulative sums from the root."""
     n = theta.size
@@ -525,20 +589,26 @@ def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
     J^T W maps a unit load at node i to the generalized force h n_j ds_i on every element
     j before i; J' maps dtheta_j to the velocity change h (c_v n_j - omega_j e_j) of
     every node beyond j, so both are prefix/suffix structures and C costs O(n^2) after
-    the solve.
+    the solve. Also returns the LU factors of K (for the chord Newton of a nearby step).
     """
     n = theta.size
     m = 2 * (n + 1)
     ex, ey = np.cos(theta), np.sin(theta)
     lu = tangent.copy()
     piv = _lu_factor(lu)
-    # x = K^{-1} J^T W; column (i, c) of J^T W is h ds_i n_j[c] for the elements j < i.
+    # x = K^{-1} J^T W; column (i, c) of J^T W is h ds_i n_j[c] for the elements j < i, so
+    # column (i, c) of x is h ds_i times the prefix sum over j < i of K^{-1}[:, j] n_j[c]:
+    # K^{-1} (n columns) and the prefix sums cost half the solves with J^T W (2n + 2 columns)
+    inverse = np.eye(n)
+    _lu_solve_many(lu, piv, inverse)
     x = np.zeros((n, m))
-    for j in range(n):
-        for i in range(j + 1, n + 1):
-            x[j, 2 * i] = -h * weights[i] * ey[j]
-            x[j, 2 * i + 1] = h * weights[i] * ex[j]
-    _lu_solve_many(lu, piv, x)
+    for r in range(n):
+        sum_x = sum_y = 0.0
+        for i in range(1, n + 1):
+            sum_x += inverse[r, i - 1] * ex[i - 1]
+            sum_y += inverse[r, i - 1] * ey[i - 1]
+            x[r, 2 * i] = -h * weights[i] * sum_y
+            x[r, 2 * i + 1] = h * weights[i] * sum_x
     # C = J' x: node i's row is the sum over the elements j < i of h (c_v n_j - omega_j e_j) x_j.
     coupling = np.zeros((m, m))
     for j in range(n):
@@ -549,7 +619,7 @@ def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
         for c in range(m):
             row_x[c] = above_x[c] + dvx * xj[c]
             row_y[c] = above_y[c] + dvy * xj[c]
-    return coupling, x
+    return coupling, x, lu, piv
 
 
 # ---------------------------------------------------------------------------------------
@@ -574,6 +644,16 @@ def _fitted_clamp_weight(lambda_h: float) -> float:
 
 
 def _check_root(root: RootState) -> None:
+    # fast path (twice per coupled pass): a sum of finite values is finite unless it
+    # overflows, and any non-finite value makes it non-finite; otherwise the checks below
+    # name the culprit (or pass, after an overflow)
+    position, velocity, acceleration = root.position, root.velocity, root.acceleration
+    if (type(position) is np.ndarray and type(velocity) is np.ndarray and type(acceleration) is np.ndarray
+            and position.shape == velocity.shape == acceleration.shape == (2,)
+            and math.isfinite(float(position[0] + position[1] + velocity[0] + velocity[1] + acceleration[0]
+                                    + acceleration[1]) + root.angle + root.angular_velocity
+                              + root.angular_acceleration)):
+        return
     for name in ("position", "velocity", "acceleration"):
         value = getattr(root, name)
         if np.shape(value) != (2,) or not (math.isfinite(value[0]) and math.isfinite(value[1])):
@@ -655,6 +735,7 @@ class BilaminarRay:
         # Start as the straight ray at rest on a fixed root, so a new instance is usable at once.
         #: (dt, root, offset, step_count, angles, d angles / d load, load) of the last mobility()
         self._linearisation: tuple | None = None
+        self._no_lu, self._no_piv = np.zeros((1, 1)), np.zeros(1, dtype=np.int64)  # "no factors" for _alpha_step
         self.reset(RootState.at_rest())
 
     # -- state -----------------------------------------------------------------------
@@ -715,6 +796,15 @@ class BilaminarRay:
         )
         self._reactions = state.reactions
 
+    def rewind(self, state: RayState) -> None:
+        """:meth:`set_state` back to the state of the last :meth:`mobility` call, keeping that
+        linearisation as the starting guess of the next :meth:`step` (which otherwise starts
+        from the predictor): a coupled step that is repeated under a corrected load."""
+        lin = self._linearisation
+        self.set_state(state)
+        if lin is not None and lin[3] == self.step_count:
+            self._linearisation = lin
+
     # -- one implicit step -------------------------------------------------------------
 
     def step(self, dt: float, root: RootState, epsilon: float, load: np.ndarray) -> None:
@@ -727,7 +817,10 @@ class BilaminarRay:
         """
         dt, offset, force = self._check_step_input(dt, root, epsilon, load)
         guess = self._linear_guess(dt, root, offset, np.asarray(load, dtype=float))
-        theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False, guess)
+        # from the linearisation's guess, Newton keeps its tangent's factors (a chord
+        # iteration: the load, and so the tangent, differ little; same tolerance)
+        factors = None if guess is None or self._linearisation is None else self._linearisation[7:9]
+        theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False, guess, factors)
         self._set(
             theta,
             omega,
@@ -766,11 +859,12 @@ class BilaminarRay:
         dt, offset, force = self._check_step_input(dt, root, epsilon, load_ref)
         theta, omega, _, _, tangent = self._solve_step(dt, root, offset, force, True)
         c_v = self._gamma / (self._beta_n * dt)
-        coupling, angles_per_load = _mobility_matrix(theta, omega, c_v, self.element_length, self.weights, tangent)
+        coupling, angles_per_load, lu, piv = _mobility_matrix(theta, omega, c_v, self.element_length,
+                                                              self.weights, tangent)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
         self._linearisation = (dt, root, offset, int(self.step_count), theta, angles_per_load,
-                               np.array(load_ref, dtype=float))
+                               np.array(load_ref, dtype=float), lu, piv)
         _, velocities, _ = self._kinematics(theta, omega, np.zeros_like(theta), root)
         u_free = velocities - (coupling @ np.asarray(load_ref, dtype=float).ravel()).reshape(-1, 2)
         return u_free, coupling
@@ -869,7 +963,8 @@ class BilaminarRay:
         expected = (self.n_elements + 1, 2)
         if load.shape != expected:
             raise ValueError(f"load must have shape {expected} (nodes, xy), got {load.shape}")
-        if not np.all(np.isfinite(load)):
+        # the sum is finite only if every entry is (an overflow falls through to the exact check)
+        if not math.isfinite(load.sum()) and not np.all(np.isfinite(load)):
             bad = np.flatnonzero(~np.all(np.isfinite(load), axis=1))
             raise ValueError(f"load is not finite at nodes {bad.tolist()}")
         return np.ascontiguousarray(self.weights[:, None] * load)
@@ -906,11 +1001,11 @@ class BilaminarRay:
         lin = self._linearisation
         if lin is None or lin[0] != dt or lin[1] is not root or lin[2] != offset or lin[3] != self.step_count:
             return None
-        _, _, _, _, theta, angles_per_load, load_ref = lin
+        _, _, _, _, theta, angles_per_load, load_ref, _, _ = lin
         return theta - self.angles + angles_per_load @ (load - load_ref).ravel()
 
     def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_tangent: bool,
-                    guess: np.ndarray | None = None):
+                    guess: np.ndarray | None = None, factors: tuple | None = None):
         """Generalized-alpha predictor and Newton solve of R(theta_{n+1}) = 0.
 
         Post-condition: (theta, omega, acc, aux, tangent) at t + dt with acc the true
@@ -922,44 +1017,22 @@ class BilaminarRay:
         theta_n, omega_n, acc_n, aux_n = self.angles, self.angular_velocities, self._acc, self._aux
         # Everything at t + dt is affine in the increment x = theta_{n+1} - theta_n:
         # aux = x / (beta dt^2) + aux_0, omega = c_v x + omega_0, acc = c_a x + acc_0.
-        aux_0 = -omega_n / (beta_n * dt) - (0.5 - beta_n) / beta_n * aux_n
-        omega_0 = omega_n + dt * ((1.0 - gamma) * aux_n + gamma * aux_0)
-        acc_0 = ((1.0 - am) * aux_0 + am * aux_n - af * acc_n) / (1.0 - af)
+        # The scalars here, the arrays in one compiled call (_alpha_step: the same operations).
         c_v = gamma / (beta_n * dt)
         c_a = (1.0 - am) / ((1.0 - af) * beta_n * dt**2)
-        if guess is None:  # predictor: second-order Taylor step
-            guess = dt * omega_n + 0.5 * dt**2 * acc_n
         root_acc = np.asarray(root.acceleration, dtype=float)
-        increment, iterations, norm = _newton(
-            theta_n,
-            omega_0,
-            acc_0,
-            c_v,
-            c_a,
-            self.element_length,
-            self._mass,
-            force,
-            root_acc,
-            self._c_bend,
-            self._c_clamp,
-            self._shear_h,
-            self._d,
-            float(root.angle),
-            offset,
-            guess,
-            self.newton_tol,
-            self.max_newton_iterations,
-        )
+        theta, omega, acc, aux, iterations, norm = _alpha_step(
+            theta_n, omega_n, acc_n, aux_n, dt, beta_n * dt, (0.5 - beta_n) / beta_n, gamma, am, af,
+            0.5 * dt**2, beta_n * dt**2, c_v, c_a, guess is None, theta_n if guess is None else guess,
+            factors is not None, *(factors if factors is not None else (self._no_lu, self._no_piv)),
+            self.element_length, self._mass, force, root_acc, self._c_bend, self._c_clamp, self._shear_h,
+            self._d, float(root.angle), offset, self.newton_tol, self.max_newton_iterations)
         if not norm <= self.newton_tol:
             raise StructureDivergedError(
                 f"structure step {self.step_count + 1} (t={self.time + dt:.6g} s, dt={dt:g} s): "
                 f"Newton correction of the element angles |dtheta|={norm:.3g} rad after "
                 f"{iterations} iterations (tol {self.newton_tol:g})"
             )
-        theta = theta_n + increment
-        omega = omega_0 + c_v * increment
-        acc = acc_0 + c_a * increment
-        aux = aux_0 + increment / (beta_n * dt**2)
         tangent = None
         if want_tangent:
             _, tangent, _ = self._assemble(theta, omega, acc, c_v, c_a, force, root, offset)

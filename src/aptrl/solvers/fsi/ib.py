@@ -85,6 +85,7 @@ it allows is ``alpha |F|``: ~1e-7 m/s for the ray's loads in a developed flow,
 from __future__ import annotations
 
 import functools
+import math
 import weakref
 from dataclasses import dataclass
 
@@ -171,11 +172,25 @@ def _cells_from_first_face(x: np.ndarray, faces: np.ndarray, h: float, fits: np.
     """Position of ``x`` in cells from the first face, where the kernel sees uniform
     cells of size ``h``: within 3 cells of every point the spacing must be ``h``
     (``fits``, from :func:`_kernel_fits`)."""
-    cell = np.searchsorted(faces, x, side="right") - 1
-    if cell.min() < 0 or cell.max() >= fits.size or not fits[cell].all():
+    out = np.empty(x.size)
+    if not _cells_in_fitting_core(np.ascontiguousarray(x, dtype=float), faces, float(h), fits, out):
         raise ValueError("immersed points must lie at least 3 uniform cells inside the "
                          "domain (the uniform core of a stretched grid)")
-    return cell + (x - faces[cell]) / h
+    return out
+
+
+@numba.njit(cache=True)
+def _cells_in_fitting_core(x, faces, h, fits, out):  # pragma: no cover
+    """``out = cell + (x - faces[cell]) / h`` (``cell`` the cell holding ``x``, right-closed
+    faces); False where a point's cell is outside the grid or not in ``fits``. One compiled
+    call per axis and step instead of a handful of array operations."""
+    cells = np.searchsorted(faces, x, side="right") - 1
+    for k in range(x.size):
+        cell = cells[k]
+        if cell < 0 or cell >= fits.size or not fits[cell]:
+            return False
+        out[k] = cell + (x[k] - faces[cell]) / h
+    return True
 
 
 @numba.njit(cache=True)
@@ -259,7 +274,8 @@ class Markers:
     def build(cls, grid: Grid, points: np.ndarray, weights: np.ndarray) -> Markers:
         points = np.asarray(points, dtype=float)
         n = points.shape[0]
-        if not np.all(np.isfinite(points)):
+        # a sum is finite only if every entry is (an overflow falls through to the exact check)
+        if not math.isfinite(points.sum()) and not np.all(np.isfinite(points)):
             raise ValueError("immersed points must be finite")
         fits_x, fits_y = _kernel_fits(grid)
         a = _cells_from_first_face(points[:, 0], grid.xf, grid.core_spacing[0], fits_x)
@@ -362,8 +378,10 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
         for c in range(2):
             kx0, kx1, kx2 = kernel[k, c, 0, 0], kernel[k, c, 0, 1], kernel[k, c, 0, 2]
             ky0, ky1, ky2 = kernel[k, c, 1, 0], kernel[k, c, 1, 1], kernel[k, c, 1, 2]
-            for l in range(n):
+            for l in range(k, n):
                 for d in range(2):
+                    if l == k and d < c:
+                        continue  # the lower triangle is the mirror image (below)
                     # correlations p[a - a2 + 2] = sum k[a] l[a2], summed in the order of
                     # the loops over a, a2 (kept in registers)
                     lx0, lx1, lx2 = kernel[l, d, 0, 0], kernel[l, d, 0, 1], kernel[l, d, 0, 2]
@@ -382,6 +400,7 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
                             row += py[q] * R[si + p, sj + q]
                         total += px[p] * row
                     A[2 * k + c, 2 * l + d] = scale * weights[l] * total
+                    A[2 * l + d, 2 * k + c] = scale * weights[k] * total
     return A
 
 
@@ -446,6 +465,19 @@ class CouplingResult:
     iterations: int
 
 
+@numba.njit(cache=True)
+def _preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
+    """``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step) in one pass, the
+    operations of ``(dt * A_1 + C)`` and then ``M_ii += alpha``."""
+    n = unit_matrix.shape[0]
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = dt * unit_matrix[i, j] + C[i, j]
+        M[i, i] += alpha
+    return M
+
+
 def _getrf(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """LU factors of ``M`` (overwritten), LAPACK directly: scipy's ``lu_factor`` wrapper costs
     as much as the factorisation of the 82 x 82 coupling matrix."""
@@ -493,6 +525,7 @@ class StrongCoupling:
         self.assemblies = 0  # how often A was (re)built, for cost accounting
         self._lu: tuple[np.ndarray, np.ndarray] | None = None
         self._lu_key: tuple | None = None
+        self._lu_mobility: np.ndarray | None = None  # the mobility factorised in _lu (None: C = 0)
 
     @property
     def alpha(self) -> float:
@@ -502,6 +535,12 @@ class StrongCoupling:
     def fluid_matrix(self, markers: Markers, dt: float | None = None) -> np.ndarray:
         """``A`` for ``markers`` and step ``dt`` (default: nominal), reused while the points
         stay within ``refresh_distance`` (``A`` is linear in ``dt``: stored per unit step)."""
+        self._assemble(markers)
+        assert self._fluid_matrix is not None  # assembled above on the first call
+        return (self.fluid.dt if dt is None else dt) * self._fluid_matrix
+
+    def _assemble(self, markers: Markers) -> None:
+        """``A`` per unit step for ``markers`` unless the stored one is within ``refresh_distance``."""
         ref = self._reference_points
         dx, _ = markers.grid.core_spacing
         if (ref is None or ref.shape != markers.points.shape
@@ -512,12 +551,11 @@ class StrongCoupling:
                 self._fluid_matrix = self._green.fluid_matrix(markers, 1.0)
             self._reference_points = markers.points.copy()
             self.assemblies += 1
-        assert self._fluid_matrix is not None  # assembled above on the first call
-        return (self.fluid.dt if dt is None else dt) * self._fluid_matrix
 
     def solve(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
               u_free: np.ndarray, mobility: np.ndarray | None = None,
-              initial_force: np.ndarray | None = None, dt: float | None = None) -> CouplingResult:
+              initial_force: np.ndarray | None = None, dt: float | None = None,
+              reuse_factorisation: bool = False) -> CouplingResult:
         """Force and end-of-step velocity for the predicted (ghosted) ``u*, v*`` of a step ``dt``
         (default: the fluid's nominal step).
 
@@ -531,6 +569,9 @@ class StrongCoupling:
                 spread into ``u*`` before the first projection, so the iteration only
                 has to find the change of force over the step: with the contraction of
                 ``M`` (~1e-2) that usually meets the tolerance without a correction.
+            reuse_factorisation: the same points, ``dt`` and ``mobility`` array (unchanged)
+                as the last call, whose factorisation of ``M`` is then reused (a chord
+                pass of the structure-fluid Newton iteration); ignored if any differs.
         """
         fluid, poisson, n2 = self.fluid, self.fluid.poisson, 2 * markers.size
         dt = fluid.dt if dt is None else float(dt)
@@ -553,16 +594,17 @@ class StrongCoupling:
 
         C = np.zeros((n2, n2)) if mobility is None else mobility
         alpha = self.alpha_per_dt * dt
-        fluid_matrix = self.fluid_matrix(markers, dt)
+        self._assemble(markers)
+        assert self._fluid_matrix is not None  # assembled above
         # a prescribed motion (C = 0) with an unchanged A and dt has the same M as the last step
         key = (self.assemblies, dt)
-        if mobility is None and self._lu_key == key and self._lu is not None:
+        same = self._lu is not None and self._lu_key == key and mobility is self._lu_mobility
+        if same and (mobility is None or reuse_factorisation):
+            assert self._lu is not None
             lu = self._lu
         else:
-            M = fluid_matrix + C
-            M.flat[::n2 + 1] += alpha
-            lu = _getrf(M)
-            self._lu, self._lu_key = lu, (key if mobility is None else None)
+            lu = _getrf(_preconditioner(self._fluid_matrix, dt, C, alpha))
+            self._lu, self._lu_key, self._lu_mobility = lu, key, mobility
         target = u_free.ravel()
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
@@ -572,7 +614,7 @@ class StrongCoupling:
             du, dv = markers.spread_patch(increment.reshape(-1, 2), scale)
             div = np.empty((xs.stop - xs.start, ys.stop - ys.start))
             _divergence(du, dv, fluid.inv_dx[xs], fluid.inv_dy[ys], div)
-            phi_hat += poisson.solve_spectral(div, (xs, ys))
+            poisson.add_solve_spectral_box(div, (xs, ys), phi_hat)
             u[u_patch] += du
             v[v_patch] += dv
             body = target - C @ force
