@@ -27,6 +27,7 @@ from aptrl.agents import config_class, make_agent
 from aptrl.config import from_dict
 from aptrl.envs.rewards import GSConstants, RewardSchedule, reward_fn
 from aptrl.replay.buffer import ReplayBuffer
+from aptrl.replay.prefetch import BatchPrefetcher, DirectSampler, batch_source
 from aptrl.training.config import TrainConfig
 from aptrl.training.limiter import UTDLimiter
 from aptrl.training.worker import EnvInfo
@@ -56,13 +57,13 @@ class Learner:
         self.agent = make_agent(cfg.algo, info.obs_dim, info.act_dim, self.agent_cfg, seed=cfg.seed)
         self.batch_size = int(self.agent_cfg.batch_size)
         self.buffer = ReplayBuffer(cfg.buffer_size, info.obs_dim, info.act_dim, info.physics_keys, seed=cfg.seed)
+        self.batches: BatchPrefetcher | DirectSampler = self._batch_source()
         self.limiter = UTDLimiter(cfg.schedule.utd_pieces, cfg.schedule.learning_starts)
         self.publish_fn = publish
         self.log = log or (lambda msg: None)
         self.publish_every = cfg.schedule.publish_every if cfg.strategy == "apt" else 0
         self._init_rewards()
         self.trained_stage: str | None = None  # the reward of the latest gradient update
-        self.last_agent_metrics: dict[str, float] = {}
         self._updates_since_publish = 0
         # telemetry of the current metrics window (read and reset by Telemetry)
         self.busy = 0.0
@@ -160,14 +161,33 @@ class Learner:
         """``n`` gradient steps, publishing weights every ``publish_every`` (APT)."""
         t0 = time.perf_counter()
         for _ in range(n):
-            batch = self.buffer.sample(self.batch_size, self.agent.device)
-            self.last_agent_metrics = self.agent.update(batch)
+            self.agent.step(self.batches.next())  # no host synchronisation per update
             self._updates_since_publish += 1
             if self.publish_every and self._updates_since_publish >= self.publish_every:
                 self.publish()
         if n > 0:  # the stage cannot change within one call
             self.trained_stage = self.stage_name()
         self.busy += time.perf_counter() - t0
+
+    @property
+    def last_agent_metrics(self) -> dict[str, float]:
+        """The agent's metrics of the latest update: one device-to-host copy, so read only
+        when a metrics row is written."""
+        return self.agent.metrics()
+
+    def _batch_source(self) -> BatchPrefetcher | DirectSampler:
+        return batch_source(self.buffer, self.batch_size, self.agent.device, int(self.agent_cfg.prefetch))
+
+    def restart_batches(self) -> None:
+        """Drop the batches sampled ahead and start a fresh prefetcher: the sampler's RNG
+        state is then the one the next batch is drawn from (a checkpoint saves it, so a
+        resumed run and the run that went on sample the same next batches)."""
+        self.batches.close()
+        self.batches = self._batch_source()
+
+    def close(self) -> None:
+        """Stop the prefetcher's thread (idempotent)."""
+        self.batches.close()
 
     def publish(self) -> None:
         if self.publish_fn is not None:
@@ -190,7 +210,11 @@ class Learner:
     def state_dict(self) -> dict[str, Any]:
         """Everything but the stored transitions (they are persisted as buffer segments):
         agent with optimisers and RNGs, counters, the sampler's and torch's RNG states.
-        Only tensors, numbers, strings, lists and dicts: loadable with ``weights_only``."""
+        Only tensors, numbers, strings, lists and dicts: loadable with ``weights_only``.
+
+        Restarts the batch prefetcher first (:meth:`restart_batches`): the saved sampler
+        state must not be ahead by batches sampled but not yet trained on."""
+        self.restart_batches()
         return {
             "agent": self.agent.state_dict(),
             "interactions": self.interactions,
@@ -210,6 +234,7 @@ class Learner:
         if len(records) > self.buffer.capacity:
             records = records[-self.buffer.capacity :]
         self.agent.load_state_dict(state["agent"])
+        self.batches.close()  # nothing sampled before the load may be trained on
         self.buffer.add(records)
         self.buffer.total_inserted = int(state["interactions"])
         self.buffer.rng.bit_generator.state = ast.literal_eval(state["buffer_rng"])
@@ -220,6 +245,7 @@ class Learner:
         if self.reward_schedule is not None and self.buffer.size:
             self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.unflushed = []
+        self.batches = self._batch_source()
 
 
 def learner_threads(requested: int, n_workers: int) -> int:

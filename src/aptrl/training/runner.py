@@ -300,6 +300,7 @@ class Runner:
             signal.signal(signal.SIGINT, old_int)
             self.backend.close()
             self.evaluator.close()
+            learner.close()  # the prefetcher's thread; a checkpoint below starts none
             self.write_metrics()
             self.checkpoint()
             telemetry.close()

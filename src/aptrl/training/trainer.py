@@ -15,8 +15,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from aptrl.config import from_dict, to_dict
 from aptrl.envs.rewards import RewardSchedule
 from aptrl.envs.spec import EnvSpec
@@ -40,10 +38,10 @@ class Trainer:
         cfg.validate()
         self.cfg = cfg
         self.n_workers = 1 if cfg.strategy == "st" else cfg.workers
-        torch.set_num_threads(learner_threads(cfg.learner_threads, self.n_workers))
         self.env_spec = EnvSpec(cfg.env, dict(cfg.env_kwargs), cfg.step_cost, cfg.step_cost_sigma)
         self.env_info = info = probe_env(self.env_spec)
         self.learner = Learner(cfg, info)
+        self.learner.agent.set_threads(learner_threads(cfg.learner_threads, self.n_workers))
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = cfg.out or f"runs/{cfg.env.split('/')[-1]}-{cfg.strategy}{self.n_workers}-{cfg.algo}-{stamp}"
         resolved = to_dict(cfg)
