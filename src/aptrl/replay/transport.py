@@ -14,9 +14,9 @@ instruction leaves every object usable by the learner and by its replacement.
   counter (a seqlock): the learner makes it odd, copies, makes it even; a reader copies
   and retries if the counter was odd or changed meanwhile. Readers write nothing shared,
   so a reader killed halfway through a copy affects no one.
-- :class:`StopFlag` and :class:`MessageRing`: the stop request and the workers' fault
-  messages, in the same lock-free style (a ``multiprocessing`` Event or Queue holds a
-  lock while it is used).
+- :class:`StopFlag`, :class:`PauseFlag` and :class:`MessageRing`: the stop request, the
+  rate limiter's pause request and the workers' fault messages, in the same lock-free
+  style (a ``multiprocessing`` Event or Queue holds a lock while it is used).
 
 Ordering: each side's stores become visible in program order on x86-64 (TSO), and the
 interpreter's own atomic operations between two Python statements act as barriers on
@@ -259,6 +259,18 @@ class StopFlag:
 
     def is_set(self) -> bool:
         return bool(self._flag.value)
+
+
+class PauseFlag(StopFlag):
+    """The learner's request that APT workers pause between steps (the two-sided rate limiter).
+
+    One byte in shared memory: only the learner writes it, workers only read it (each
+    polls it between two steps), so a worker SIGKILLed while paused holds nothing and its
+    replacement simply reads the flag as it stands.
+    """
+
+    def clear(self) -> None:
+        self._flag.value = 0
 
 
 class MessageRing:

@@ -22,7 +22,7 @@ import numpy as np
 
 from aptrl.processes import start_child
 from aptrl.replay.buffer import transition_dtype
-from aptrl.replay.transport import MessageRing, StopFlag, TransitionRing, WeightBoard
+from aptrl.replay.transport import MessageRing, PauseFlag, StopFlag, TransitionRing, WeightBoard
 from aptrl.training.worker import (
     N_STATS,
     STAT_STEP_START,
@@ -124,6 +124,17 @@ class WorkerBackend:
             max(0, self.random_steps_per_worker - int(self.received[k])),
         )
 
+    supports_pause = False
+    """Whether :meth:`pause_workers` works: workers on this machine, sharing its cores."""
+
+    def pause_workers(self, paused: bool) -> None:
+        """Ask the workers to pause between steps, or to go on (where :attr:`supports_pause`)."""
+        raise NotImplementedError(f"{type(self).__name__} workers cannot be paused")
+
+    def in_flight(self) -> int:
+        """Transitions the workers wrote that :meth:`drain` has not returned yet (0: unknown)."""
+        return 0
+
     def pending(self) -> int:
         """Lock-step mode: transitions released but not yet drained."""
         return int(self.released.sum() - self.received.sum())
@@ -138,6 +149,7 @@ class LocalBackend(WorkerBackend):
         self.rings = [TransitionRing(self.ctx, self.dtype, self.ring_capacity) for _ in range(self.n_workers)]
         self.weights = WeightBoard(self.ctx, self.n_params)
         self.stop_event = StopFlag(self.ctx)
+        self.pause_flag = PauseFlag(self.ctx)
         self.stats_raw = self.ctx.RawArray("d", self.n_workers * N_STATS)
         self.stats = np.frombuffer(self.stats_raw, dtype=np.float64).reshape(self.n_workers, N_STATS)
         # one message ring per worker: nothing a dying worker holds is shared with another
@@ -159,6 +171,7 @@ class LocalBackend(WorkerBackend):
             stats=self.stats_raw,
             faults=self.fault_rings[k],
             permits=self.permits[k],
+            pause=None if self.lockstep else self.pause_flag,
         )
         self.procs[k] = start_child(
             self.ctx, "aptrl.training.worker:worker_main", (self._setup(k),), (channels, os.getpid()),
@@ -235,6 +248,16 @@ class LocalBackend(WorkerBackend):
                 proc.join(2.0)
         self.faults()
 
+    supports_pause = True
+
+    def pause_workers(self, paused: bool) -> None:
+        """APT: ask the workers to pause between steps (``True``) or to go on; lock-free,
+        they see it at their next step."""
+        if paused:
+            self.pause_flag.set()
+        else:
+            self.pause_flag.clear()
+
     # ------------------------------------------------------------------ data path
     def drain(self) -> np.ndarray:
         """All transitions written since the last drain, from every worker."""
@@ -242,6 +265,10 @@ class LocalBackend(WorkerBackend):
         for k, part in enumerate(parts):
             self.received[k] += len(part)
         return np.concatenate(parts) if parts else np.empty(0)
+
+    def in_flight(self) -> int:
+        """Transitions written into the rings and not yet drained (two counter reads each)."""
+        return sum(ring.head() - ring.tail() for ring in self.rings)
 
     def publish(self, flat: np.ndarray, version: int) -> None:
         self.weights.publish(flat, version)

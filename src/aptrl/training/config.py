@@ -19,7 +19,7 @@ def resolve_env_id(name: str) -> str:
     return ENV_ALIASES.get(name.lower(), name)
 
 
-def parse_utd(spec: str) -> tuple[tuple[int, float], ...]:
+def parse_utd(spec: str, name: str = "schedule.max_utd") -> tuple[tuple[int, float], ...]:
     """Parse an update-to-data limit: ``"1"`` or ``"0:0.125,20000:12.5"``.
 
     The second form is piecewise constant in the number of inserted transitions: from
@@ -27,7 +27,7 @@ def parse_utd(spec: str) -> tuple[tuple[int, float], ...]:
     """
     text = str(spec).strip()
     if not text:
-        raise ConfigError("schedule.max_utd: empty")
+        raise ConfigError(f"{name}: empty")
     try:
         if ":" not in text:
             pieces = [(0, float(text))]
@@ -37,13 +37,13 @@ def parse_utd(spec: str) -> tuple[tuple[int, float], ...]:
                 start, value = part.split(":")
                 pieces.append((int(float(start)), float(value)))
     except ValueError as exc:
-        raise ConfigError(f"schedule.max_utd: cannot parse {spec!r}; use a number or 'N0:U0,N1:U1,...'") from exc
+        raise ConfigError(f"{name}: cannot parse {spec!r}; use a number or 'N0:U0,N1:U1,...'") from exc
     starts = [p[0] for p in pieces]
     if starts[0] != 0 or starts != sorted(starts) or len(set(starts)) != len(starts):
-        raise ConfigError(f"schedule.max_utd: milestones must start at 0 and increase: {spec!r}")
+        raise ConfigError(f"{name}: milestones must start at 0 and increase: {spec!r}")
     for _, u in pieces:
         if not (u >= 0):
-            raise ConfigError(f"schedule.max_utd: limits must be >= 0 (or inf), got {u}")
+            raise ConfigError(f"{name}: limits must be >= 0 (or inf), got {u}")
     return tuple(pieces)
 
 
@@ -64,6 +64,12 @@ class ScheduleConfig:
     """APT: gradient updates between two publications of the actor weights to the workers."""
     collect_steps: int = 1
     """ST/SPT: steps each environment takes per iteration (the paper's n_i) before the updates of that iteration."""
+    min_utd: str = "auto"
+    """APT: the lower edge of the update-to-data band (``max_utd`` is the upper): when the learner falls
+    below it, the workers pause between steps until the learner is back in the upper half of the band.
+    A number or piecewise ``N0:U0,...`` like ``max_utd``; ``off``: workers never pause; ``auto``:
+    ``0.9 x max_utd`` where workers share cores with the learner (a CPU learner with local-process
+    workers), ``off`` for a GPU learner or Ray workers, where pausing a simulator frees nothing."""
 
     def validate(self) -> None:
         for name in ("learning_starts", "random_steps"):
@@ -73,10 +79,36 @@ class ScheduleConfig:
             if getattr(self, name) < 1:
                 raise ConfigError(f"schedule.{name} must be >= 1, got {getattr(self, name)}")
         parse_utd(self.max_utd)
+        if self.min_utd not in ("auto", "off"):
+            from aptrl.training.limiter import check_band
+
+            lower = parse_utd(self.min_utd, "schedule.min_utd")
+            if any(math.isinf(u) for _, u in lower):
+                raise ConfigError(f"schedule.min_utd must be finite, got {self.min_utd!r}")
+            try:
+                check_band(self.utd_pieces, lower)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from exc
 
     @property
     def utd_pieces(self) -> tuple[tuple[int, float], ...]:
         return parse_utd(self.max_utd)
+
+    def min_utd_pieces(self, shared_cores: bool) -> tuple[tuple[int, float], ...] | None:
+        """The lower UTD limit in force, ``None`` for none; ``shared_cores``: the learner
+        computes on the cores the workers step on (what ``auto`` decides on)."""
+        if self.min_utd == "off":
+            return None
+        if self.min_utd == "auto":
+            upper = self.utd_pieces
+            if not shared_cores or any(math.isinf(u) for _, u in upper):
+                return None
+            return tuple((n, AUTO_BAND * u) for n, u in upper)
+        return parse_utd(self.min_utd, "schedule.min_utd")
+
+
+AUTO_BAND = 0.9
+"""``min_utd = auto``: the lower edge of the band as a share of ``max_utd``."""
 
 
 @dataclass
@@ -85,6 +117,10 @@ class EvalConfig:
 
     every: int = 5000
     """Interactions between two evaluations (0 disables periodic evaluation; a final one always runs)."""
+    every_seconds: float = 0.0
+    """Seconds of run wall time between two evaluations; > 0 replaces ``every`` (evaluations then
+    come on the clock only), so that in an equal-wall-time comparison a strategy that collects
+    more data is not charged more evaluations. 0: off."""
     episodes: int = 4
     """Test episodes per evaluation, each from a fixed start state (reset seeds ``seed``, ``seed + 1``, ...)."""
     seed: int = 1_000_000
@@ -95,6 +131,8 @@ class EvalConfig:
     def validate(self) -> None:
         if self.every < 0:
             raise ConfigError(f"eval.every must be >= 0, got {self.every}")
+        if not (self.every_seconds >= 0 and math.isfinite(self.every_seconds)):
+            raise ConfigError(f"eval.every_seconds must be a finite number >= 0 (0: off), got {self.every_seconds}")
         if self.episodes < 1:
             raise ConfigError(f"eval.episodes must be >= 1, got {self.episodes}")
 
@@ -209,6 +247,11 @@ class TrainConfig:
             raise ConfigError(f"restart_window must be > 0 seconds, got {self.restart_window}")
         if self.learner_threads < 0:
             raise ConfigError(f"learner_threads must be >= 0, got {self.learner_threads}")
+        if self.backend == "ray" and self.schedule.min_utd not in ("auto", "off"):
+            raise ConfigError(
+                f"schedule.min_utd={self.schedule.min_utd!r} pauses workers that share cores with the learner; "
+                f"Ray workers run elsewhere and have no pause signal (use auto or off)"
+            )
         if self.ring_capacity < 2:
             raise ConfigError(f"ring_capacity must be >= 2, got {self.ring_capacity}")
         self.env = resolve_env_id(self.env)

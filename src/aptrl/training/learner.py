@@ -7,11 +7,9 @@ its complete state (:meth:`Learner.state_dict`). It never starts a process, slee
 writes a file, so it is tested on its own with records built in memory; the runners
 (:mod:`aptrl.training.runner`) schedule it against the workers.
 
-A two-sided limiter (one that also pauses the workers when the learner falls behind the
-data) replaces :attr:`Learner.limiter` and gets a second question next to
-:meth:`Learner.allowed_updates` ("may the workers go on?"), which the runner's loop asks
-before it drains; the learner's counters (:attr:`Learner.interactions`,
-:attr:`Learner.updates`) are all it needs, and nothing else here changes.
+Under APT with workers that share the learner's cores, :attr:`Learner.limiter` is the
+two-sided :class:`~aptrl.training.limiter.RateLimiter`, and the runner also asks
+:meth:`Learner.workers_may_run` ("may the workers go on?") in its loop.
 """
 
 from __future__ import annotations
@@ -29,7 +27,7 @@ from aptrl.envs.rewards import GSConstants, RewardSchedule, reward_fn
 from aptrl.replay.buffer import ReplayBuffer
 from aptrl.replay.prefetch import BatchPrefetcher, DirectSampler, batch_source
 from aptrl.training.config import TrainConfig
-from aptrl.training.limiter import UTDLimiter
+from aptrl.training.limiter import RateLimiter, UTDLimiter
 from aptrl.training.worker import EnvInfo
 
 
@@ -58,7 +56,7 @@ class Learner:
         self.batch_size = int(self.agent_cfg.batch_size)
         self.buffer = ReplayBuffer(cfg.buffer_size, info.obs_dim, info.act_dim, info.physics_keys, seed=cfg.seed)
         self.batches: BatchPrefetcher | DirectSampler = self._batch_source()
-        self.limiter = UTDLimiter(cfg.schedule.utd_pieces, cfg.schedule.learning_starts)
+        self.limiter = make_limiter(cfg, self.agent.device.type == "cpu")
         self.publish_fn = publish
         self.log = log or (lambda msg: None)
         self.publish_every = cfg.schedule.publish_every if cfg.strategy == "apt" else 0
@@ -71,6 +69,7 @@ class Learner:
         # transitions ingested since the last checkpoint: the next buffer segment
         self.unflushed: list[np.ndarray] = []
         self.on_ingest: Callable[[int], None] | None = None  # the progress bar
+        self.after_step: Callable[[], None] | None = None  # the runner's pacing of the workers
 
     # ------------------------------------------------------------------ rewards (GSLF)
     def _init_rewards(self) -> None:
@@ -157,11 +156,31 @@ class Learner:
             return 0
         return self.limiter.allowed(self.interactions, self.agent.updates)
 
+    @property
+    def paces_workers(self) -> bool:
+        """Whether the limiter is two-sided (the runner then asks :meth:`workers_may_run`)."""
+        return isinstance(self.limiter, RateLimiter)
+
+    def workers_may_run(self, in_flight: int = 0) -> bool:
+        """Two-sided limiter: False while the workers should pause because the learner is
+        behind the band; ``in_flight``: transitions written by the workers, not yet
+        ingested. Never pauses them while the learner could not catch up by itself (too
+        few transitions for a batch), so the two never wait for each other."""
+        limiter = self.limiter
+        if not isinstance(limiter, RateLimiter):
+            return True
+        if self.allowed_updates() == 0:
+            limiter.paused = False
+            return True
+        return limiter.workers_may_run(min(self.interactions + in_flight, self.cfg.interactions), self.agent.updates)
+
     def update(self, n: int) -> None:
         """``n`` gradient steps, publishing weights every ``publish_every`` (APT)."""
         t0 = time.perf_counter()
         for _ in range(n):
             self.agent.step(self.batches.next())  # no host synchronisation per update
+            if self.after_step is not None:
+                self.after_step()
             self._updates_since_publish += 1
             if self.publish_every and self._updates_since_publish >= self.publish_every:
                 self.publish()
@@ -246,6 +265,27 @@ class Learner:
             self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.unflushed = []
         self.batches = self._batch_source()
+
+
+def make_limiter(cfg: TrainConfig, cpu_learner: bool) -> UTDLimiter:
+    """The run's UTD limiter: two-sided (:class:`RateLimiter`) under APT where ``min_utd``
+    asks for it (``auto``: a CPU learner with local-process workers, which share its cores),
+    else the one-sided :class:`UTDLimiter`. SPT and ST run in lock-step and need no pause."""
+    sched = cfg.schedule
+    lower = sched.min_utd_pieces(shared_cores=cpu_learner and cfg.backend == "local")
+    if cfg.strategy != "apt" or lower is None:
+        return UTDLimiter(sched.utd_pieces, sched.learning_starts)
+    return RateLimiter(sched.utd_pieces, lower, sched.learning_starts, slack=sched.update_chunk)
+
+
+def paused_threads(requested: int) -> int:
+    """Torch threads for the learner while every worker is paused: all cores (the
+    evaluator is idle most of the time), or as requested."""
+    import os
+
+    if requested > 0:
+        return requested
+    return max(1, os.cpu_count() or 1)
 
 
 def learner_threads(requested: int, n_workers: int) -> int:

@@ -27,7 +27,8 @@ from aptrl.training.backends import LocalBackend
 from aptrl.training.checkpointer import Checkpointer
 from aptrl.training.config import TrainConfig
 from aptrl.training.evaluator import EvalRequest, EvalSetup, Evaluator
-from aptrl.training.learner import Learner
+from aptrl.training.learner import Learner, learner_threads, paused_threads
+from aptrl.training.limiter import RateLimiter
 from aptrl.training.rundir import RunDir
 from aptrl.training.telemetry import Telemetry
 from aptrl.training.worker import EnvInfo
@@ -96,7 +97,9 @@ class Runner:
         self.resolved_config = resolved_config
         self.state = RunState()
         every = cfg.eval.every
-        self._next_eval = every if every > 0 else math.inf
+        self._clock_evals = cfg.eval.every_seconds > 0  # then the interaction schedule is off
+        self._next_eval = every if every > 0 and not self._clock_evals else math.inf
+        self._next_eval_time = cfg.eval.every_seconds if self._clock_evals else math.inf
         self._next_checkpoint = cfg.checkpoint_interval
         self.stopped_by = "interactions"
         self.backend: LocalBackend | RayBackend
@@ -164,7 +167,11 @@ class Runner:
         self.state.generation += 1
         self.state.eval_index = next_eval_index
         every = self.cfg.eval.every
-        self._next_eval = (self.learner.interactions // every + 1) * every if every > 0 else math.inf
+        if self._clock_evals:
+            seconds = self.cfg.eval.every_seconds
+            self._next_eval_time = (self.state.wall_time // seconds + 1) * seconds
+        elif every > 0:
+            self._next_eval = (self.learner.interactions // every + 1) * every
         self._next_checkpoint = self.state.wall_time + self.cfg.checkpoint_interval
 
     # ------------------------------------------------------------------ housekeeping
@@ -182,6 +189,11 @@ class Runner:
         if self.learner.interactions >= self._next_eval:
             self.submit_eval()
             self._next_eval += self.cfg.eval.every
+        elif self._clock_evals and self.telemetry.now() >= self._next_eval_time:
+            self.submit_eval()
+            seconds = self.cfg.eval.every_seconds
+            # one evaluation per due time; times missed while it was busy are not made up
+            self._next_eval_time = (self.telemetry.now() // seconds + 1) * seconds
         self.telemetry.write_evals(self.evaluator.poll())
         if self.evaluator.restarts > evaluator_restarts:
             self.state.evaluator_restarts += self.evaluator.restarts - evaluator_restarts
@@ -319,19 +331,59 @@ class Runner:
 
 
 class AptRunner(Runner):
-    """APT, paper Algorithm 2: the workers free-running (started once, never waited for)."""
+    """APT, paper Algorithm 2: the workers free-running (started once, never waited for).
+
+    Where workers share cores with the learner (a two-sided limiter,
+    ``schedule.min_utd``), they pause between steps while the learner is behind the band,
+    and the learner takes the cores they leave (``agent.set_threads``)."""
 
     def loop(self) -> None:
         learner, backend = self.learner, self.backend
         chunk = self.cfg.schedule.update_chunk
-        while self.budget_left():
-            learner.ingest(backend.drain())  # whatever the workers wrote since the last look
-            n = min(learner.allowed_updates(), chunk)  # the UTD limiter is the only bound
-            if n > 0:
-                learner.update(n)  # publishes every publish_every updates
-            else:
-                time.sleep(0.0005)  # the limiter holds the learner; workers keep stepping
-            self.housekeeping()
+        pacing = learner.paces_workers and backend.supports_pause
+        self._workers_paused = False
+        if pacing:
+            assert isinstance(learner.limiter, RateLimiter)
+            self.telemetry.log(
+                f"two-sided rate limiter: workers pause below min_utd {self.cfg.schedule.min_utd} "
+                f"({learner.limiter.lower.pieces}), the learner waits above max_utd "
+                f"{self.cfg.schedule.max_utd}"
+            )
+            # looked at after every update, not every chunk: a free env's workers write
+            # hundreds of transitions during one chunk of a slow learner
+            learner.after_step = self.pace
+        try:
+            while self.budget_left():
+                learner.ingest(backend.drain())  # whatever the workers wrote since the last look
+                if pacing:
+                    self.pace()
+                n = min(learner.allowed_updates(), chunk)  # the UTD limiter bounds the learner
+                if n > 0:
+                    learner.update(n)  # publishes every publish_every updates
+                else:
+                    time.sleep(0.0005)  # the limiter holds the learner; workers keep stepping
+                self.housekeeping()
+        finally:
+            learner.after_step = None
+            if pacing and self._workers_paused:
+                self.set_paused(False)
+
+    def pace(self) -> None:
+        """Pause or resume the workers by the two-sided limiter."""
+        paused = not self.learner.workers_may_run(self.backend.in_flight())
+        if paused != self._workers_paused:
+            self.set_paused(paused)
+
+    def set_paused(self, paused: bool) -> None:
+        self._workers_paused = paused
+        requested = self.cfg.learner_threads
+        # threads = the cores the running workers leave; more than free cores slows every update
+        threads = paused_threads(requested) if paused else learner_threads(requested, self.n_workers)
+        if not paused:
+            self.learner.agent.set_threads(threads)  # fewer threads before the workers take the cores
+        self.backend.pause_workers(paused)
+        if paused:
+            self.learner.agent.set_threads(threads)
 
 
 class LockstepRunner(Runner):

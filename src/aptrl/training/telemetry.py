@@ -20,7 +20,14 @@ from aptrl.training.config import TrainConfig
 from aptrl.training.evaluator import EvalRequest
 from aptrl.training.learner import Learner
 from aptrl.training.rundir import RunDir
-from aptrl.training.worker import STAT_ACTIVE, STAT_EPISODES, STAT_FAULTS, STAT_LAST_RETURN, STAT_WAIT
+from aptrl.training.worker import (
+    STAT_ACTIVE,
+    STAT_EPISODES,
+    STAT_FAULTS,
+    STAT_LAST_RETURN,
+    STAT_PAUSED,
+    STAT_WAIT,
+)
 
 METRIC_COLUMNS = [
     "wall_time",
@@ -30,6 +37,7 @@ METRIC_COLUMNS = [
     "learner_busy",
     "worker_busy_mean",
     "worker_busy_min",
+    "worker_paused",
     "policy_lag_mean",
     "policy_lag_max",
     "transitions_per_s",
@@ -65,6 +73,7 @@ class Telemetry:
             "updates": 0,
             "worker_active": None,
             "worker_wait": None,
+            "worker_paused": None,
         }
 
     # ------------------------------------------------------------------ clock and events
@@ -133,16 +142,21 @@ class Telemetry:
         now = self.now()
         last = self._last_row
         dt = max(now - last["t"], 1e-9)
-        active, wait = stats[:, STAT_ACTIVE], stats[:, STAT_WAIT]
+        active, paused_s = stats[:, STAT_ACTIVE], stats[:, STAT_PAUSED]
+        wait = stats[:, STAT_WAIT] + paused_s
         # busy = share of the window a worker spent stepping, acting and writing, i.e. not
-        # waiting (for a lock-step permit or a full ring). Waits are published the moment
-        # they end; a worker that only started during the window counts its active share.
+        # waiting (for a lock-step permit or a full ring) nor paused (by the rate limiter).
+        # Waits are published the moment they end; a worker that only started during the
+        # window counts its active share.
         if last["worker_active"] is None or last["worker_active"].shape != active.shape:
             busy = np.clip((active - wait) / dt, 0.0, 1.0)
+            paused = np.clip(paused_s / dt, 0.0, 1.0)
         else:
             running = last["worker_active"] > 0
             fresh = np.clip((active - wait) / dt, 0.0, 1.0)
             busy = np.where(running, np.clip(1.0 - (wait - last["worker_wait"]) / dt, 0.0, 1.0), fresh)
+            paused = np.where(running, np.clip((paused_s - last["worker_paused"]) / dt, 0.0, 1.0),
+                              np.clip(paused_s / dt, 0.0, 1.0))
         lags = np.concatenate(learner.lags) if learner.lags else np.zeros(0)
         interactions, updates = learner.interactions, learner.updates
         d_int = interactions - last["interactions"]
@@ -156,6 +170,7 @@ class Telemetry:
             "learner_busy": min(learner.busy / dt, 1.0),
             "worker_busy_mean": float(busy.mean()) if busy.size else math.nan,
             "worker_busy_min": float(busy.min()) if busy.size else math.nan,
+            "worker_paused": float(paused.mean()) if paused.size else math.nan,
             "policy_lag_mean": float(lags.mean()) if lags.size else math.nan,
             "policy_lag_max": float(lags.max()) if lags.size else math.nan,
             "transitions_per_s": d_int / dt,
@@ -188,6 +203,7 @@ class Telemetry:
             "updates": updates,
             "worker_active": active,
             "worker_wait": wait,
+            "worker_paused": paused_s,
         }
 
     def _tb_scalars(self, scalars: dict[str, Any], step: int) -> None:

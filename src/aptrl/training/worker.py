@@ -39,10 +39,13 @@ from aptrl.envs.spec import EnvSpec
     STAT_LAST_RETURN,
     STAT_HEARTBEAT,
     STAT_STEP_START,
-) = range(8)
-N_STATS = 8
+    STAT_PAUSED,
+) = range(9)
+N_STATS = 9
 """``STAT_STEP_START``: wall-clock time (``time.time``) the running ``env.step`` began, 0 between
-steps; the backend's ``step_timeout`` watches it."""
+steps; the backend's ``step_timeout`` watches it. ``STAT_PAUSED``: seconds paused by the rate
+limiter (APT workers sharing cores with the learner)."""
+PAUSE_POLL = 0.0005  # seconds between two looks at the pause flag while paused
 CHECK_INTERVAL = 0.001  # seconds between two looks at the stop flag, parent and heartbeat
 
 
@@ -108,6 +111,7 @@ class WorkerChannels:
     stats: Any  # RawArray('d', n_workers * N_STATS)
     faults: Any  # MessageRing of (worker_id, message) (put_nowait)
     permits: Any = None  # Semaphore in lock-step mode (SPT), None for APT
+    pause: Any = None  # PauseFlag (is_set) of the two-sided rate limiter, None where workers never pause
 
 
 @dataclass(frozen=True)
@@ -255,6 +259,7 @@ class EnvWorker:
         """
         start = time.perf_counter()
         wait = 0.0
+        paused = 0.0
         next_check = start
         while True:
             now = time.perf_counter()
@@ -265,6 +270,12 @@ class EnvWorker:
                 if parent_pid is not None and os.getppid() != parent_pid:
                     return  # orphaned: the learner died, nobody will read our data
                 next_check = now + CHECK_INTERVAL
+            if self.ch.pause is not None and self.ch.pause.is_set():
+                # the learner is behind: leave it the core until it is back in the band
+                time.sleep(PAUSE_POLL)
+                paused += time.perf_counter() - now
+                self.stats[STAT_PAUSED] = paused
+                continue
             if self.ch.permits is not None:
                 got = self.ch.permits.acquire(timeout=0.05)
                 wait += time.perf_counter() - now
@@ -281,6 +292,7 @@ class EnvWorker:
                 wait += waited
                 self.stats[STAT_WAIT] = wait
         self._heartbeat(time.perf_counter() - start, wait)
+        self.stats[STAT_PAUSED] = paused
         self.env.close()
 
     def _heartbeat(self, active: float, wait: float) -> None:

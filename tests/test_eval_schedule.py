@@ -1,0 +1,47 @@
+"""Evaluation on a wall-clock schedule (``eval.every_seconds``)."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from aptrl.config import ConfigError, from_dict
+from aptrl.training.config import TrainConfig
+from aptrl.training.trainer import train
+
+
+def test_evaluations_follow_the_clock_not_the_interactions(tmp_path):
+    cfg = from_dict(
+        TrainConfig,
+        {
+            "env": "target",
+            "strategy": "spt",
+            "workers": 2,
+            "interactions": 100_000,
+            "time_limit": 4.0,
+            "step_cost": 0.002,
+            "out": str(tmp_path / "run"),
+            "agent": {"hidden": (16, 16), "batch_size": 16},
+            "progress": False,
+            "schedule": {"learning_starts": 50, "random_steps": 50},
+            # every 50 interactions would be dozens of evaluations; the clock schedule replaces it
+            "eval": {"every": 50, "every_seconds": 1.0, "episodes": 1},
+        },
+    )
+    result = train(cfg)
+    with (result.run_dir / "eval.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    times = [float(r["wall_time"]) for r in rows]
+    periodic, final = times[:-1], times[-1]
+    # one evaluation per elapsed second (the final one at the time limit comes on its own)
+    assert 2 <= len(periodic) <= 4, times
+    for k, t in enumerate(periodic, start=1):
+        assert k <= t < k + 1, times
+    assert final >= 4.0 and int(rows[-1]["interactions"]) == result.interactions
+
+
+@pytest.mark.parametrize("value", [-1.0, float("inf"), float("nan")])
+def test_bad_every_seconds_is_rejected(value):
+    with pytest.raises(ConfigError, match="eval.every_seconds"):
+        from_dict(TrainConfig, {"eval": {"every_seconds": value}})
