@@ -279,13 +279,13 @@ def make_limiter(cfg: TrainConfig, cpu_learner: bool) -> UTDLimiter:
 
 
 def paused_threads(requested: int) -> int:
-    """Torch threads for the learner while every worker is paused: all cores (the
-    evaluator is idle most of the time), or as requested."""
-    import os
-
-    if requested > 0:
-        return requested
-    return max(1, os.cpu_count() or 1)
+    """Torch threads for the learner while every worker is paused: the cores the workers
+    leave, less one for the evaluator (:func:`learner_threads` with no worker running), or
+    as requested. Not every core: with every core given to it, a 2-thread learner (KS,
+    2 x 512 SAC, 2 cores) fell from ~45 to ~6 updates/s once another job took one core,
+    the collapse of threads that wait for each other on an oversubscribed machine; the
+    evaluator is such a process whenever it runs."""
+    return learner_threads(requested, 0)
 
 
 def learner_threads(requested: int, n_workers: int) -> int:

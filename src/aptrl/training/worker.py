@@ -45,7 +45,9 @@ N_STATS = 9
 """``STAT_STEP_START``: wall-clock time (``time.time``) the running ``env.step`` began, 0 between
 steps; the backend's ``step_timeout`` watches it. ``STAT_PAUSED``: seconds paused by the rate
 limiter (APT workers sharing cores with the learner)."""
-PAUSE_POLL = 0.0005  # seconds between two looks at the pause flag while paused
+PAUSE_POLL = 0.002
+"""Seconds between two looks at the pause flag while paused: a shorter sleep costs a paused
+worker several percent of a core in wake-ups (0.5 ms: ~13 % measured), taken from the learner."""
 CHECK_INTERVAL = 0.001  # seconds between two looks at the stop flag, parent and heartbeat
 
 
