@@ -13,6 +13,16 @@ from aptrl.training.config import TrainConfig
 from aptrl.training.learner import Learner
 from aptrl.training.worker import probe_env
 
+_made: list[Learner] = []
+
+
+@pytest.fixture(autouse=True)
+def _close_learners():
+    """Stop each learner's batch prefetcher thread: none may outlive its test."""
+    yield
+    while _made:
+        _made.pop().close()
+
 
 def make_learner(**over):
     values = {"env": "target", "strategy": "apt", "interactions": 500, "agent": {"hidden": (16, 16), "batch_size": 8},
@@ -21,7 +31,9 @@ def make_learner(**over):
     cfg.validate()
     info = probe_env(EnvSpec(cfg.env, {}))
     published = []
-    return Learner(cfg, info, publish=lambda flat, v: published.append(v)), published
+    learner = Learner(cfg, info, publish=lambda flat, v: published.append(v))
+    _made.append(learner)
+    return learner, published
 
 
 def records(n, start=0, worker=0):
