@@ -7,11 +7,9 @@ its complete state (:meth:`Learner.state_dict`). It never starts a process, slee
 writes a file, so it is tested on its own with records built in memory; the runners
 (:mod:`aptrl.training.runner`) schedule it against the workers.
 
-A two-sided limiter (one that also pauses the workers when the learner falls behind the
-data) replaces :attr:`Learner.limiter` and gets a second question next to
-:meth:`Learner.allowed_updates` ("may the workers go on?"), which the runner's loop asks
-before it drains; the learner's counters (:attr:`Learner.interactions`,
-:attr:`Learner.updates`) are all it needs, and nothing else here changes.
+Under APT with workers that share the learner's cores, :attr:`Learner.limiter` is the
+two-sided :class:`~aptrl.training.limiter.RateLimiter`, and the runner also asks
+:meth:`Learner.workers_may_run` ("may the workers go on?") in its loop.
 """
 
 from __future__ import annotations
@@ -27,8 +25,9 @@ from aptrl.agents import config_class, make_agent
 from aptrl.config import from_dict
 from aptrl.envs.rewards import GSConstants, RewardSchedule, reward_fn
 from aptrl.replay.buffer import ReplayBuffer
+from aptrl.replay.prefetch import BatchPrefetcher, DirectSampler, batch_source
 from aptrl.training.config import TrainConfig
-from aptrl.training.limiter import UTDLimiter
+from aptrl.training.limiter import RateLimiter, UTDLimiter
 from aptrl.training.worker import EnvInfo
 
 
@@ -56,13 +55,13 @@ class Learner:
         self.agent = make_agent(cfg.algo, info.obs_dim, info.act_dim, self.agent_cfg, seed=cfg.seed)
         self.batch_size = int(self.agent_cfg.batch_size)
         self.buffer = ReplayBuffer(cfg.buffer_size, info.obs_dim, info.act_dim, info.physics_keys, seed=cfg.seed)
-        self.limiter = UTDLimiter(cfg.schedule.utd_pieces, cfg.schedule.learning_starts)
+        self.batches: BatchPrefetcher | DirectSampler = self._batch_source()
+        self.limiter = make_limiter(cfg, self.agent.device.type == "cpu")
         self.publish_fn = publish
         self.log = log or (lambda msg: None)
         self.publish_every = cfg.schedule.publish_every if cfg.strategy == "apt" else 0
         self._init_rewards()
         self.trained_stage: str | None = None  # the reward of the latest gradient update
-        self.last_agent_metrics: dict[str, float] = {}
         self._updates_since_publish = 0
         # telemetry of the current metrics window (read and reset by Telemetry)
         self.busy = 0.0
@@ -70,6 +69,7 @@ class Learner:
         # transitions ingested since the last checkpoint: the next buffer segment
         self.unflushed: list[np.ndarray] = []
         self.on_ingest: Callable[[int], None] | None = None  # the progress bar
+        self.after_step: Callable[[], None] | None = None  # the runner's pacing of the workers
 
     # ------------------------------------------------------------------ rewards (GSLF)
     def _init_rewards(self) -> None:
@@ -156,18 +156,57 @@ class Learner:
             return 0
         return self.limiter.allowed(self.interactions, self.agent.updates)
 
+    @property
+    def paces_workers(self) -> bool:
+        """Whether the limiter is two-sided (the runner then asks :meth:`workers_may_run`)."""
+        return isinstance(self.limiter, RateLimiter)
+
+    def workers_may_run(self, in_flight: int = 0) -> bool:
+        """Two-sided limiter: False while the workers should pause because the learner is
+        behind the band; ``in_flight``: transitions written by the workers, not yet
+        ingested. Never pauses them while the learner could not catch up by itself (too
+        few transitions for a batch), so the two never wait for each other."""
+        limiter = self.limiter
+        if not isinstance(limiter, RateLimiter):
+            return True
+        if self.allowed_updates() == 0:
+            limiter.paused = False
+            return True
+        return limiter.workers_may_run(min(self.interactions + in_flight, self.cfg.interactions), self.agent.updates)
+
     def update(self, n: int) -> None:
         """``n`` gradient steps, publishing weights every ``publish_every`` (APT)."""
         t0 = time.perf_counter()
         for _ in range(n):
-            batch = self.buffer.sample(self.batch_size, self.agent.device)
-            self.last_agent_metrics = self.agent.update(batch)
+            self.agent.step(self.batches.next())  # no host synchronisation per update
+            if self.after_step is not None:
+                self.after_step()
             self._updates_since_publish += 1
             if self.publish_every and self._updates_since_publish >= self.publish_every:
                 self.publish()
         if n > 0:  # the stage cannot change within one call
             self.trained_stage = self.stage_name()
         self.busy += time.perf_counter() - t0
+
+    @property
+    def last_agent_metrics(self) -> dict[str, float]:
+        """The agent's metrics of the latest update: one device-to-host copy, so read only
+        when a metrics row is written."""
+        return self.agent.metrics()
+
+    def _batch_source(self) -> BatchPrefetcher | DirectSampler:
+        return batch_source(self.buffer, self.batch_size, self.agent.device, int(self.agent_cfg.prefetch))
+
+    def restart_batches(self) -> None:
+        """Drop the batches sampled ahead and start a fresh prefetcher: the sampler's RNG
+        state is then the one the next batch is drawn from (a checkpoint saves it, so a
+        resumed run and the run that went on sample the same next batches)."""
+        self.batches.close()
+        self.batches = self._batch_source()
+
+    def close(self) -> None:
+        """Stop the prefetcher's thread (idempotent)."""
+        self.batches.close()
 
     def publish(self) -> None:
         if self.publish_fn is not None:
@@ -190,7 +229,11 @@ class Learner:
     def state_dict(self) -> dict[str, Any]:
         """Everything but the stored transitions (they are persisted as buffer segments):
         agent with optimisers and RNGs, counters, the sampler's and torch's RNG states.
-        Only tensors, numbers, strings, lists and dicts: loadable with ``weights_only``."""
+        Only tensors, numbers, strings, lists and dicts: loadable with ``weights_only``.
+
+        Restarts the batch prefetcher first (:meth:`restart_batches`): the saved sampler
+        state must not be ahead by batches sampled but not yet trained on."""
+        self.restart_batches()
         return {
             "agent": self.agent.state_dict(),
             "interactions": self.interactions,
@@ -210,6 +253,7 @@ class Learner:
         if len(records) > self.buffer.capacity:
             records = records[-self.buffer.capacity :]
         self.agent.load_state_dict(state["agent"])
+        self.batches.close()  # nothing sampled before the load may be trained on
         self.buffer.add(records)
         self.buffer.total_inserted = int(state["interactions"])
         self.buffer.rng.bit_generator.state = ast.literal_eval(state["buffer_rng"])
@@ -220,6 +264,28 @@ class Learner:
         if self.reward_schedule is not None and self.buffer.size:
             self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.unflushed = []
+        self.batches = self._batch_source()
+
+
+def make_limiter(cfg: TrainConfig, cpu_learner: bool) -> UTDLimiter:
+    """The run's UTD limiter: two-sided (:class:`RateLimiter`) under APT where ``min_utd``
+    asks for it (``auto``: a CPU learner with local-process workers, which share its cores),
+    else the one-sided :class:`UTDLimiter`. SPT and ST run in lock-step and need no pause."""
+    sched = cfg.schedule
+    lower = sched.min_utd_pieces(shared_cores=cpu_learner and cfg.backend == "local")
+    if cfg.strategy != "apt" or lower is None:
+        return UTDLimiter(sched.utd_pieces, sched.learning_starts)
+    return RateLimiter(sched.utd_pieces, lower, sched.learning_starts, slack=sched.update_chunk)
+
+
+def paused_threads(requested: int) -> int:
+    """Torch threads for the learner while every worker is paused: the cores the workers
+    leave, less one for the evaluator (:func:`learner_threads` with no worker running), or
+    as requested. Not every core: with every core given to it, a 2-thread learner (KS,
+    2 x 512 SAC, 2 cores) fell from ~45 to ~6 updates/s once another job took one core,
+    the collapse of threads that wait for each other on an oversubscribed machine; the
+    evaluator is such a process whenever it runs."""
+    return learner_threads(requested, 0)
 
 
 def learner_threads(requested: int, n_workers: int) -> int:
