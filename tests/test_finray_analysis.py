@@ -67,19 +67,8 @@ def test_baseline_best_cases_with_their_series(baseline_dir, tmp_path):
         fa.read_baseline(bare).case("efficiency")
 
 
-def _figure_of(monkeypatch, draw):
-    """Run ``draw`` and return the matplotlib figure it saved."""
-    import matplotlib.figure
 
-    saved = []
-    original = matplotlib.figure.Figure.savefig
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
-                        lambda self, *a, **k: (saved.append(self), original(self, *a, **k))[1])
-    draw()
-    return saved[-1]
-
-
-def test_finray_report_figures(finray_run, baseline_dir, tmp_path, monkeypatch):
+def test_finray_report_figures(finray_run, baseline_dir, tmp_path, figure_of):
     from aptrl.cli import main
 
     copy = tmp_path / "copied"  # the figures come from the folder alone
@@ -94,7 +83,7 @@ def test_finray_report_figures(finray_run, baseline_dir, tmp_path, monkeypatch):
 
     # the control figure: the stored episode against the most efficient sinusoid and the unactuated ray
     best = fa.read_baseline(baseline_dir)
-    fig = _figure_of(monkeypatch, lambda: fa.control_figure(run, tmp_path / "c.png", best))
+    fig = figure_of(lambda: fa.control_figure(run, tmp_path / "c.png", best))
     ep, _ = fa.pick_episode(run)
     lines = {str(line.get_label()): line for line in fig.axes[1].get_lines()}
     eff = best.case("efficiency")
@@ -124,7 +113,7 @@ def test_half_written_episode_files_are_ignored(finray_run, tmp_path):
     assert max(fa.episode_files(run)) == last and fa.pick_episode(run)[1] == last
 
 
-def test_failed_evaluations_are_left_out_of_the_stage_figures(finray_run, tmp_path, monkeypatch):
+def test_failed_evaluations_are_left_out_of_the_stage_figures(finray_run, tmp_path, figure_of):
     copy = tmp_path / "failed"
     shutil.copytree(finray_run, copy)
     text = (copy / "eval.csv").read_text().splitlines()
@@ -134,7 +123,7 @@ def test_failed_evaluations_are_left_out_of_the_stage_figures(finray_run, tmp_pa
     row[col] = "1"
     (copy / "eval.csv").write_text("\n".join([text[0], ",".join(row), *text[2:]]) + "\n")
     run = load_run(copy)
-    fig = _figure_of(monkeypatch, lambda: fa.reward_figure(run, tmp_path / "r.png"))
+    fig = figure_of(lambda: fa.reward_figure(run, tmp_path / "r.png"))
     eta_line = next(line for line in fig.axes[1].get_lines() if str(line.get_label()).startswith("eta"))
     assert np.isnan(eta_line.get_ydata()[0]) and np.all(np.isfinite(eta_line.get_ydata()[1:]))
     assert any(str(line.get_label()) == "test episode diverged" for line in fig.axes[0].get_lines())
@@ -274,12 +263,12 @@ def test_sinusoid_offsets_at_the_numerical_steps():
     assert np.allclose(c.offset(env, 2), 0.002 * np.sin(omega * (n + np.arange(1, n + 1)) * dt + math.radians(45)))
 
 
-def test_trajectory_figure_has_the_papers_tsne_map(finray_run, tmp_path, monkeypatch):
+def test_trajectory_figure_has_the_papers_tsne_map(finray_run, tmp_path, figure_of):
     run = load_run(finray_run)
     x, index, eta = fa.trajectory_matrix(run)
     xy = fa.tsne_embedding(x)
     assert xy.shape == (len(index), 2) and np.allclose(fa.tsne_embedding(x), xy)  # seeded: reproducible
-    fig = _figure_of(monkeypatch, lambda: fa.trajectory_figure(run, tmp_path / "t.png", data=(x, index, eta)))
+    fig = figure_of(lambda: fa.trajectory_figure(run, tmp_path / "t.png", data=(x, index, eta)))
     top_pca, top_tsne, gs_panel, lf_panel, eta_panel = fig.axes[1], fig.axes[2], fig.axes[3], fig.axes[4], fig.axes[5]
     # PCA stays beside the t-SNE map
     _, proj = fa.principal_components(x)

@@ -54,17 +54,6 @@ def write_run(path: Path, returns, *, seed=0, lr=3e-4, every=100, wall_per_step=
     return path
 
 
-def _figure_of(monkeypatch, draw):
-    """Run ``draw`` and return the matplotlib figure it saved."""
-    import matplotlib.figure
-
-    saved = []
-    original = matplotlib.figure.Figure.savefig
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig",
-                        lambda self, *a, **k: (saved.append(self), original(self, *a, **k))[1])
-    draw()
-    return saved[-1]
-
 
 @pytest.fixture
 def three_runs(tmp_path):
@@ -127,9 +116,9 @@ def test_time_to_target(three_runs):
     assert [r["reached"] for r in given] == [1, 0] and math.isnan(given[1]["wall_time_mean"])
 
 
-def test_groups_figure_plots_the_mean_and_interval(three_runs, tmp_path, monkeypatch):
+def test_groups_figure_plots_the_mean_and_interval(three_runs, tmp_path, figure_of):
     groups = G.group_runs([load_run(p) for p in three_runs])
-    fig = _figure_of(monkeypatch, lambda: G.groups_figure(groups, tmp_path / "g.png"))
+    fig = figure_of(lambda: G.groups_figure(groups, tmp_path / "g.png"))
     means = [line for line in fig.axes[0].get_lines() if "mean of" in str(line.get_label())]
     assert [str(m.get_label()).split(":")[0] for m in means] == [g.label for g in groups]
     assert np.allclose(means[0].get_ydata(), [1.5, 3.5, 4.5, 7.0])
@@ -280,7 +269,7 @@ def write_ks_run(path: Path, steps: int = 12, seed: int = 1000) -> Path:
     return path
 
 
-def test_ks_space_time_figure(tmp_path, monkeypatch):
+def test_ks_space_time_figure(tmp_path, figure_of):
     from aptrl.analysis.ks import ks_episode, spacetime_figure
     from aptrl.solvers.ks import ACTION_BOUND, KSSolver
 
@@ -297,7 +286,7 @@ def test_ks_space_time_figure(tmp_path, monkeypatch):
     assert not np.allclose(free[-1], ep.u[-1])
     assert np.isclose(ep.t[1], solver.control_duration)
 
-    fig = _figure_of(monkeypatch, lambda: spacetime_figure(run, tmp_path / "ks.png", data=ep))
+    fig = figure_of(lambda: spacetime_figure(run, tmp_path / "ks.png", data=ep))
     assert np.allclose(fig.axes[0].images[0].get_array(), ep.u_free)
     assert np.allclose(fig.axes[1].images[0].get_array(), ep.u)
     assert np.allclose(fig.axes[2].images[0].get_array(), ep.f)
