@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -67,11 +66,9 @@ class FaultyEnv(TargetEnv):
         if self.crash_at and n == self.crash_at:
             if not self.crash_marker:
                 os._exit(17)  # every process that gets this far: a worker that always fails
-            if not Path(self.crash_marker).exists():
-                Path(self.crash_marker).touch()
+            if _claim(self.crash_marker):
                 os._exit(17)
-        if self.hang_at and n == self.hang_at and self.hang_marker and not Path(self.hang_marker).exists():
-            Path(self.hang_marker).touch()
+        if self.hang_at and n == self.hang_at and self.hang_marker and _claim(self.hang_marker):
             time.sleep(3600)
         if self.raise_every and n % self.raise_every == 0:
             raise RuntimeError(f"simulated solver divergence at process step {n}")
@@ -143,3 +140,13 @@ class NullEnv(gym.Env[np.ndarray, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._steps += 1
         return self._obs.copy(), 0.0, False, self._steps >= self.episode_length, {}
+
+
+def _claim(marker: str) -> bool:
+    """Create ``marker``; True only for the one process that created it. An exists-then-touch
+    check let two workers that reached the same step together both crash or hang."""
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
