@@ -27,7 +27,7 @@ def run_dir(tmp_path_factory):
             "progress": False,
             "agent": {"hidden": (32, 32), "batch_size": 32},
             "schedule": {"learning_starts": 100},
-            "eval": {"every": 100, "episodes": 2},
+            "eval": {"every": 100, "episodes": 2, "wait": True},
         },
     )
     Trainer(cfg).run()

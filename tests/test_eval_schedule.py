@@ -45,3 +45,28 @@ def test_evaluations_follow_the_clock_not_the_interactions(tmp_path):
 def test_bad_every_seconds_is_rejected(value):
     with pytest.raises(ConfigError, match="eval.every_seconds"):
         from_dict(TrainConfig, {"eval": {"every_seconds": value}})
+
+
+def test_eval_wait_runs_every_due_evaluation(tmp_path):
+    """With ``eval.wait`` an evaluation due while another runs is not skipped: one row per
+    ``every`` interactions (the evaluator here is slower than training: 16 test episodes of
+    Target-v0 against single cheap steps)."""
+    cfg = from_dict(
+        TrainConfig,
+        {
+            "env": "target",
+            "strategy": "st",
+            "interactions": 120,
+            "out": str(tmp_path / "run"),
+            "agent": {"hidden": (16, 16), "batch_size": 16},
+            "progress": False,
+            "schedule": {"learning_starts": 20, "random_steps": 20},
+            "eval": {"every": 10, "episodes": 16, "wait": True},
+        },
+    )
+    result = train(cfg)
+    with (result.run_dir / "eval.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["interactions"]) for r in rows] == list(range(10, 121, 10))
+    with (result.run_dir / "metrics.csv").open(newline="") as f:
+        assert int(list(csv.DictReader(f))[-1]["eval_skipped"]) == 0

@@ -37,7 +37,7 @@ def finray_run(tmp_path_factory):
             "progress": False,
             "agent": {"hidden": (16, 16), "batch_size": 8},
             "schedule": {"learning_starts": 8, "random_steps": 8},
-            "eval": {"every": 8, "episodes": 1},
+            "eval": {"every": 8, "episodes": 1, "wait": True},  # every evaluation, even on a busy machine
         },
     )
     Trainer(cfg).run()

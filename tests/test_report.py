@@ -33,7 +33,7 @@ def write_run(path: Path, returns, *, seed=0, lr=3e-4, every=100, wall_per_step=
     n = len(returns)
     config = {"env": env, "env_kwargs": {}, "strategy": "apt", "workers": 2, "algo": "sac", "seed": seed,
               "out": str(path), "interactions": every * n, "progress": False, "reward": reward,
-              "agent": {"lr_actor": lr, "hidden": [16, 16]}, "eval": {"every": every, "episodes": 1},
+              "agent": {"lr_actor": lr, "hidden": [16, 16]}, "eval": {"every": every, "episodes": 1, "wait": True},
               **(kind_extra or {})}
     meta = {"kind": "train", "config": config, "git_commit": "abc123", "host": "testhost", "created": "today"}
     if argv is not None:

@@ -73,7 +73,7 @@ def test_gslf_stage_switch_relabels_the_buffer(tmp_path):
             "step_cost": 0.004,  # paces the workers so evaluations fall in both reward stages
             "agent": {"hidden": (32, 32), "batch_size": 32},
             "schedule": {"learning_starts": 100, "random_steps": 100},
-            "eval": {"every": 150, "episodes": 2},
+            "eval": {"every": 150, "episodes": 2, "wait": True},
         },
     )
     trainer = Trainer(cfg)

@@ -127,6 +127,11 @@ class EvalConfig:
     """First reset seed of the test start states; far from training seeds so they are never trained on."""
     save_episodes: bool = True
     """Write each evaluation's trajectories (observations, actions, rewards, physics) to ``episodes/``."""
+    wait: bool = False
+    """Training waits for a running evaluation before it starts the next one, so none is skipped.
+    Off (the default), an evaluation due while another runs replaces any still waiting and
+    training never stops for one; on, every due evaluation runs, at the cost of training time
+    whenever evaluating is slower than the interval (small test runs, slow machines)."""
 
     def validate(self) -> None:
         if self.every < 0:

@@ -223,6 +223,8 @@ class Runner:
 
     def submit_eval(self) -> None:
         learner = self.learner
+        if self.cfg.eval.wait:  # every due evaluation runs: finish the one running first
+            self.telemetry.write_evals(self.evaluator.drain())
         self.evaluator.submit(
             EvalRequest(
                 index=self.state.eval_index,
