@@ -109,3 +109,16 @@ def test_mapping_fields_take_a_json_file(tmp_path):
     assert from_dict(TrainConfig, {"reward_constants": '{"c1": 2}'}).reward_constants == {"c1": 2}
     with pytest.raises(ConfigError, match="no such JSON file"):
         from_dict(TrainConfig, {"reward_constants": str(tmp_path / "missing.json")})
+
+
+def test_eval_reset_options_from_a_json_list_on_the_command_line():
+    cfg = from_dict(TrainConfig, {"eval": {"episodes": 3,
+                                           "reset_options": '[{}, {"start": "periodic", "periodic_cycles": 1}]'}})
+    assert cfg.eval.reset_options == ({}, {"start": "periodic", "periodic_cycles": 1})
+    assert [cfg.eval.options_of(j) for j in range(3)] == [{}, {"start": "periodic", "periodic_cycles": 1}, {}]
+    with pytest.raises(ConfigError, match=r"eval.reset_options\[1\]: expected a mapping"):
+        from_dict(TrainConfig, {"eval": {"reset_options": '[{}, 3]'}})
+    with pytest.raises(ConfigError, match="eval.reset_options: expected a JSON list"):
+        from_dict(TrainConfig, {"eval": {"reset_options": '[{"start": }]'}})
+    with pytest.raises(ConfigError, match="3 entries for eval.episodes=2"):
+        from_dict(TrainConfig, {"eval": {"episodes": 2, "reset_options": '[{}, {}, {}]'}})

@@ -11,7 +11,7 @@ import pytest
 
 from aptrl.analysis import finray as fa
 from aptrl.analysis.replay import replay_figures, replay_run
-from aptrl.analysis.runs import load_run
+from aptrl.analysis.runs import load_episodes, load_run
 from aptrl.baselines.sinusoid import grid_search
 from aptrl.config import from_dict
 from aptrl.training.config import TrainConfig
@@ -23,7 +23,7 @@ FAST = {"cycles": 0.02, "steps_per_control": 5, "solver": {"cells_per_length": 1
 @pytest.fixture(scope="module")
 def finray_run(tmp_path_factory):
     """ST on FinRay-v0 with GSLF (r_GS, then r_LF from 24 interactions), 4-step episodes,
-    an evaluation every 8 interactions."""
+    an evaluation every 8 interactions on two test starts (rest and a periodic flow)."""
     out = tmp_path_factory.mktemp("runs") / "finray"
     cfg = from_dict(
         TrainConfig,
@@ -37,7 +37,9 @@ def finray_run(tmp_path_factory):
             "progress": False,
             "agent": {"hidden": (16, 16), "batch_size": 8},
             "schedule": {"learning_starts": 8, "random_steps": 8},
-            "eval": {"every": 8, "episodes": 1, "wait": True},  # every evaluation, even on a busy machine
+            # every evaluation, even on a busy machine; a second test start: the flow after 0.01 cycles
+            "eval": {"every": 8, "episodes": 2, "wait": True,
+                     "reset_options": ({}, {"start": "periodic", "periodic_cycles": 0.01})},
         },
     )
     Trainer(cfg).run()
@@ -171,6 +173,12 @@ def test_replay_reproduces_the_stored_episode(finray_run, baseline_dir, tmp_path
     assert index == max(fa.episode_files(run)) and sorted(replay.snapshots) == [2, 4]
     assert sorted(replay.shapes) == [2, 3, 4]
     assert np.allclose(replay.thrust, ep["physics"]["thrust"])
+    assert ep["options"] == {} and load_episodes(fa.episode_files(run)[index])[1]["options"] == {
+        "start": "periodic", "periodic_cycles": 0.01}
+    # the second start is replayed from its own flow
+    periodic, ep1, _ = replay_run(run, episode=1, snapshot_steps=(4,), last=3)
+    assert periodic.difference < 1e-9 and np.allclose(periodic.thrust, ep1["physics"]["thrust"])
+    assert not np.allclose(ep1["physics"]["thrust"], ep["physics"]["thrust"])
 
     base = replay_baseline(run, baseline_dir, last=3)  # the best efficiency sinusoid, as stored
     eff = fa.read_baseline(baseline_dir).case("efficiency")

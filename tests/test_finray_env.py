@@ -147,6 +147,32 @@ def test_periodic_start_is_generated_once_and_reused(tmp_path, monkeypatch):
     assert not np.array_equal(obs1, rest)
 
 
+def test_reset_options_choose_distinct_fixed_starts(tmp_path, monkeypatch):
+    """The dynamics ignore the seed, so distinct test starts come from reset options: from
+    rest, and the flows after different numbers of unactuated cycles; each is the same every time."""
+    monkeypatch.setenv("APTRL_CACHE_DIR", str(tmp_path))
+    env = make()
+    starts = [{}, {"start": "periodic", "periodic_cycles": 0.01}, {"start": "periodic", "periodic_cycles": 0.02}]
+    first = [env.reset(seed=0, options=o)[0] for o in starts]
+    env.reset(options=starts[1])
+    assert env.sim.step_index == 10  # 0.01 cycles at 2 Hz, dt 0.5 ms
+    again = [env.reset(seed=5, options=o)[0] for o in starts]
+    for a, b in zip(first, again):
+        assert np.array_equal(a, b)
+    for i in range(3):
+        for j in range(i):
+            assert not np.array_equal(first[i], first[j]), (i, j)
+    assert len(list(tmp_path.glob("finray_periodic_*.npz"))) == 2  # one cached flow per cycle count
+    with pytest.raises(ValueError, match="unknown options.*'cycles'"):
+        env.reset(options={"cycles": 1})
+    with pytest.raises(ValueError, match="start must be 'rest' or 'periodic', got 'warm'"):
+        env.reset(options={"start": "warm"})
+    with pytest.raises(ValueError, match="periodic_cycles must be > 0"):
+        env.reset(options={"start": "periodic", "periodic_cycles": 0})
+    with pytest.raises(ValueError, match="needs start='rest'"):
+        env.reset(options={"start": "periodic", "epsilon": 0.001})
+
+
 def test_offset_is_bounded():
     env = make(epsilon_max=0.0002)  # less than one full action (3.14e-5 * 5 = 1.57e-4) x 2
     env.reset(seed=0)

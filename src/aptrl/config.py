@@ -127,7 +127,12 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
             return value
         raise ConfigError(f"{name}: expected a string, got {value!r}")
     if origin is tuple:
-        if isinstance(value, str):
+        if isinstance(value, str) and value.lstrip().startswith("["):
+            try:  # a JSON list (needed for lists of objects, e.g. eval.reset_options)
+                value = json.loads(value)
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"{name}: expected a JSON list, got {value!r} ({exc})") from exc
+        elif isinstance(value, str):
             value = [v for v in value.replace(",", " ").split() if v]
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{name}: expected a list, got {value!r}")

@@ -106,7 +106,7 @@ def replay_run(
     if bad:
         why = f" (the stored episode diverged: {ep['failed']})" if ep["failed"] else ""
         raise ValueError(f"snapshot steps {bad} are outside the episode's control steps 1..{n}{why}")
-    env.reset(seed=ep["seed"])
+    env.reset(seed=ep["seed"], options=ep.get("options") or None)
     replay = _drive(env, n, lambda i: env.step(actions[i - 1]), snapshot_steps,
                     range(max(1, n - last + 1), n + 1), f"RL (evaluation {index})")
     _difference(replay, ep["physics"]["thrust"], ep["physics"]["power"], tolerance)

@@ -93,6 +93,8 @@ def load_episodes(path: str | Path) -> list[dict[str, Any]]:
                     "rewards": f[f"ep{j}_rewards"],
                     "physics": {k: f[f"ep{j}_physics"][:, i] for i, k in enumerate(keys)},
                     "seed": int(f[f"ep{j}_seed"]),
+                    # reset options (runs before they were recorded: none)
+                    "options": json.loads(str(f[f"ep{j}_options"])) if f"ep{j}_options" in f.files else {},
                     "failed": str(f[f"ep{j}_failed"]),
                 }
             )

@@ -75,7 +75,9 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
     (uniform flow), ray straight at the root state of t = 0; the first ~20 control steps
     are a transition. ``start="periodic"``: the flow after ``periodic_cycles`` cycles of the
     unactuated ray, generated deterministically on first use and cached on disk. The
-    dynamics are deterministic: the seed changes nothing.
+    dynamics are deterministic: the seed changes nothing. Distinct fixed test starts come
+    from reset options instead: ``reset(options={"start": "periodic", "periodic_cycles": 1})``
+    (the evaluator's ``eval.reset_options``).
 
     ## Episode End
 
@@ -159,7 +161,7 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
         obs_dim = len(self.probes) + self.n_fin_points
         self.observation_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self._initial_state: Any = None
+        self._periodic_states: dict[float, Any] = {}
         self._steps = 0
 
     # ------------------------------------------------------------------ observation
@@ -178,41 +180,55 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
         return np.concatenate([u, y]).astype(np.float32)
 
     # ------------------------------------------------------------------ episode
-    def _periodic_state(self) -> Any:
-        """The flow after ``periodic_cycles`` unactuated cycles, cached on disk by config and
-        solver revision."""
-        if self._initial_state is None:
+    def _periodic_state(self, cycles: float) -> Any:
+        """The flow after ``cycles`` unactuated cycles, kept in memory and cached on disk by
+        config, cycles and solver revision."""
+        if cycles not in self._periodic_states:
             from aptrl.cache import cache_dir
             from aptrl.solvers.fsi import REVISION
 
-            key = hashlib.sha256(repr((asdict(self.config), self.periodic_cycles, REVISION)).encode()).hexdigest()[:16]
+            key = hashlib.sha256(repr((asdict(self.config), cycles, REVISION)).encode()).hexdigest()[:16]
             path = cache_dir() / f"finray_periodic_{key}.npz"
             if path.exists():
                 # arrays only (no pickle): a cache file cannot run code when it is read
                 with np.load(path, allow_pickle=False) as arrays:
-                    self._initial_state = _state_from_arrays(self.sim.get_state(), dict(arrays))
+                    state = _state_from_arrays(self.sim.get_state(), dict(arrays))
             else:
                 self.sim.reset(0.0)
-                for _ in range(int(round(self.periodic_cycles / self.config.motion.frequency / self.config.dt))):
+                for _ in range(int(round(cycles / self.config.motion.frequency / self.config.dt))):
                     self.sim.step(0.0)
-                self._initial_state = self.sim.get_state()
+                state = self.sim.get_state()
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
-                np.savez(tmp, **_state_to_arrays(self._initial_state))
+                np.savez(tmp, **_state_to_arrays(state))
                 os.replace(tmp, path)
-        return self._initial_state
+            self._periodic_states[cycles] = state
+        return self._periodic_states[cycles]
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """``options={"epsilon": e}`` starts from the static shape for offset ``e`` (used by the
-        sinusoidal baseline, whose offset at t = 0 is ``epsilon0 sin(phi)``)."""
+        """Options, all optional: ``epsilon`` (from rest, start from the static shape for this
+        offset: the sinusoidal baseline, whose offset at t = 0 is ``epsilon0 sin(phi)``);
+        ``start`` and ``periodic_cycles`` replace the env's own for this episode (distinct
+        fixed test starts: the dynamics ignore the seed)."""
         super().reset(seed=seed)
-        epsilon = float((options or {}).get("epsilon", 0.0))
-        if self.start == "periodic":
-            self.sim.set_state(self._periodic_state())
+        options = dict(options or {})
+        unknown = set(options) - {"epsilon", "start", "periodic_cycles"}
+        if unknown:
+            raise ValueError(f"FinRay-v0 reset: unknown options {sorted(unknown)} "
+                             f"(known: epsilon, start, periodic_cycles)")
+        epsilon = float(options.get("epsilon", 0.0))
+        start = options.get("start", self.start)
+        if start not in ("rest", "periodic"):
+            raise ValueError(f"FinRay-v0 reset: start must be 'rest' or 'periodic', got {start!r}")
+        cycles = float(options.get("periodic_cycles", self.periodic_cycles))
+        if start == "periodic":
+            if not (cycles > 0 and np.isfinite(cycles)):
+                raise ValueError(f"FinRay-v0 reset: periodic_cycles must be > 0, got {cycles}")
             if epsilon != 0.0:
                 raise ValueError("a non-zero initial epsilon needs start='rest'")
+            self.sim.set_state(self._periodic_state(cycles))
         else:
             self.sim.reset(epsilon)
         self.epsilon = epsilon

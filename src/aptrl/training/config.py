@@ -125,6 +125,10 @@ class EvalConfig:
     """Test episodes per evaluation, each from a fixed start state (reset seeds ``seed``, ``seed + 1``, ...)."""
     seed: int = 1_000_000
     """First reset seed of the test start states; far from training seeds so they are never trained on."""
+    reset_options: tuple[dict[str, Any], ...] = ()
+    """Gymnasium reset options of the test episodes, one JSON object per episode in order, for envs whose
+    start states are chosen by options rather than by the seed (cycled when fewer than ``episodes``).
+    FinRay-v0, three starts: ``[{}, {"start": "periodic", "periodic_cycles": 1}, {"start": "periodic"}]``."""
     save_episodes: bool = True
     """Write each evaluation's trajectories (observations, actions, rewards, physics) to ``episodes/``."""
     wait: bool = False
@@ -140,6 +144,18 @@ class EvalConfig:
             raise ConfigError(f"eval.every_seconds must be a finite number >= 0 (0: off), got {self.every_seconds}")
         if self.episodes < 1:
             raise ConfigError(f"eval.episodes must be >= 1, got {self.episodes}")
+        for i, opts in enumerate(self.reset_options):
+            if not isinstance(opts, dict):
+                raise ConfigError(f"eval.reset_options[{i}]: expected a JSON object, got {opts!r}")
+        if len(self.reset_options) > self.episodes:
+            raise ConfigError(
+                f"eval.reset_options has {len(self.reset_options)} entries for eval.episodes={self.episodes}: "
+                f"the extra starts would never be tested"
+            )
+
+    def options_of(self, j: int) -> dict[str, Any]:
+        """Reset options of test episode ``j``."""
+        return dict(self.reset_options[j % len(self.reset_options)]) if self.reset_options else {}
 
 
 @dataclass

@@ -10,6 +10,7 @@ models training-time cost, not the policy's quality.
 from __future__ import annotations
 
 import dataclasses
+import json
 import multiprocessing as mp
 import queue
 import signal
@@ -41,14 +42,17 @@ def run_episodes(
     actor: Any,
     info: EnvInfo,
     seeds: list[int],
+    options: list[dict[str, Any]] | None = None,
 ) -> list[dict[str, Any]]:
-    """Roll out the deterministic policy once per seed; one trajectory dict per episode.
+    """Roll out the deterministic policy once per seed (with the matching reset options, if
+    given); one trajectory dict per episode.
 
     An episode whose env raises is kept as far as it got, flagged ``failed``.
     """
     episodes = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=int(seed))
+    for j, seed in enumerate(seeds):
+        opts = dict(options[j]) if options else {}
+        obs, _ = env.reset(seed=int(seed), options=opts or None)
         obs_l, act_l, rew_l, phys_l = [np.asarray(obs, dtype=np.float32).ravel()], [], [], []
         failed = ""
         while True:
@@ -70,6 +74,7 @@ def run_episodes(
         episodes.append(
             {
                 "seed": int(seed),
+                "options": opts,
                 "obs": np.asarray(obs_l),
                 "actions": np.asarray(act_l, dtype=np.float32).reshape(len(act_l), info.act_dim),
                 "rewards": np.asarray(rew_l),
@@ -137,6 +142,7 @@ def save_episodes(
         for key in ("obs", "actions", "rewards", "physics"):
             arrays[f"ep{j}_{key}"] = ep[key]
         arrays[f"ep{j}_seed"] = ep["seed"]
+        arrays[f"ep{j}_options"] = json.dumps(ep.get("options") or {}, sort_keys=True)
         arrays[f"ep{j}_failed"] = ep["failed"]
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez_compressed(tmp, **arrays)
@@ -157,6 +163,8 @@ class EvalSetup:
     """Named rewards whose returns are reported too (the stages of a GSLF schedule)."""
     constants: Any = None
     """Constants of r_GS, when a stage uses it."""
+    options: tuple[dict[str, Any], ...] = ()
+    """Reset options of each test episode (empty: none)."""
 
 
 def evaluator_main(setup: EvalSetup, requests: Any, results: Any) -> None:
@@ -175,7 +183,7 @@ def evaluator_main(setup: EvalSetup, requests: Any, results: Any) -> None:
         if req is None:
             break
         actor.load_flat_weights(req.weights)
-        episodes = run_episodes(env, actor, info, seeds)
+        episodes = run_episodes(env, actor, info, seeds, list(setup.options) or None)
         primary = req.stage if setup.rewards else None  # the reward being trained on
         summary = summarize(episodes, info.physics_keys, setup.rewards, setup.constants, primary)
         if setup.episodes_dir:

@@ -146,6 +146,7 @@ class Runner:
                 str(self.run_dir.episodes) if cfg.eval.save_episodes else None,
                 learner.reward_schedule.names() if learner.reward_schedule else (),
                 learner.reward_constants,
+                tuple(cfg.eval.options_of(j) for j in range(cfg.eval.episodes)) if cfg.eval.reset_options else (),
             )
         )
 
