@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import re
 from pathlib import Path
 
@@ -10,9 +11,9 @@ import numpy as np
 import pytest
 
 from aptrl.config import ConfigError, from_dict
-from aptrl.envs.rewards import GSConstants, RewardSchedule, reward_fn
+from aptrl.envs.rewards import GSConstants, PlateauTracker, RewardSchedule, reward_fn
 from aptrl.training.config import TrainConfig
-from aptrl.training.trainer import Trainer
+from aptrl.training.trainer import Trainer, train
 
 # two control steps by hand: F = (2, 1), P = (4, 1)
 P = {
@@ -45,11 +46,30 @@ def test_schedule_parsing():
     assert RewardSchedule.parse("gslf", 80000).stages == (("gs", 0), ("lf", 40000))
     s = RewardSchedule.parse("gs:0,lf:500", 1000)
     assert [s.stage(n) for n in (0, 499, 500, 10**6)] == [0, 0, 1, 1]
-    for bad in ("speed", "gs:10,lf:5", "gs:0,lf:x", "lf:100"):
+    p = RewardSchedule.parse("gs:0,lf:plateau", 1000)
+    assert p.on_plateau == {1} and p.spec() == "gs:0,lf:plateau" and p.stage(10**9) == 0  # never by itself
+    assert p.begin_now(1, 400).spec() == "gs:0,lf:400" and p.begin_now(1, 400).stage(400) == 1
+    capped = RewardSchedule.parse("gs:0,lf:plateau:700", 1000)
+    assert capped.stage(700) == 1 and capped.begin_now(1, 900).spec() == "gs:0,lf:700"  # the latest start holds
+    assert RewardSchedule.parse(capped.spec(), 1000) == capped
+    for bad in ("speed", "gs:10,lf:5", "gs:0,lf:x", "lf:100", "gs:plateau", "gs:0,lf:plateau,thrust:500",
+                "gs:0,lf:plateau:x"):
         with pytest.raises(ValueError, match="reward"):
             RewardSchedule.parse(bad, 100)
     with pytest.raises(ConfigError, match="reward"):
         from_dict(TrainConfig, {"reward": "speed"})
+    with pytest.raises(ConfigError, match="needs periodic evaluations"):
+        from_dict(TrainConfig, {"reward": "gs:0,lf:plateau", "eval": {"every": 0}})
+    with pytest.raises(ConfigError, match="reward_patience"):
+        from_dict(TrainConfig, {"reward_patience": 0})
+
+
+def test_plateau_tracker():
+    t = PlateauTracker(patience=2, min_delta=0.1)
+    assert [t.observe(v) for v in (-10.0, -5.0, -4.6, float("nan"), -4.9)] == [False, False, False, False, True]
+    assert t.best == -5.0 and t.seen == 4  # -4.6 is within 10 % of |-5|; nan is no evaluation
+    t.reset()
+    assert not t.observe(3.0) and t.best == 3.0
 
 
 def test_reward_needing_missing_physics_is_refused(tmp_path):
@@ -147,3 +167,36 @@ def test_resume_with_a_new_budget_keeps_the_gslf_switch(tmp_path):
     with open(out / "metrics.csv", newline="") as f:
         stages = [r["stage"] for r in csv.DictReader(f) if int(r["interactions"]) > 100]
     assert stages and set(stages) == {"lf"}
+
+
+def test_a_run_switches_on_a_plateau_and_records_where(tmp_path):
+    """ST on the toy propulsor, r_LF beginning on a plateau of the thrust test return (any
+    second evaluation is a plateau with patience 1 and a 1000x improvement required)."""
+    from aptrl.analysis.runs import load_run, reward_stages
+
+    cfg = from_dict(
+        TrainConfig,
+        {
+            "env": "aptrl/ToyPropulsor-v0",
+            "strategy": "st",
+            "interactions": 300,
+            "reward": "thrust:0,lf:plateau",
+            "reward_patience": 1,
+            "reward_min_delta": 1000.0,
+            "out": str(tmp_path / "r"),
+            "progress": False,
+            "agent": {"hidden": (16, 16), "batch_size": 16},
+            "schedule": {"learning_starts": 50, "random_steps": 50},
+            "eval": {"every": 100, "episodes": 1, "wait": True},
+        },
+    )
+    result = train(cfg)
+    run = load_run(result.run_dir)
+    log = (result.run_dir / "events.log").read_text()
+    switch = re.search(r"reward stage 1: lf from (\d+) interactions", log)
+    assert switch and "has not improved" in log, log
+    start = int(switch.group(1))
+    assert 200 <= start < 300  # the second evaluation's result came back after 200 interactions
+    assert json.loads((result.run_dir / "reward_schedule.json").read_text())["spec"] == f"thrust:0,lf:{start}"
+    assert reward_stages(run) == [("thrust", 0), ("lf", start)]
+    assert run.evals["stage"][0] == "thrust" and run.evals["stage"][-1] == "lf"

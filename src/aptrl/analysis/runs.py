@@ -61,10 +61,15 @@ def reward_stages(run: Run) -> list[tuple[str, int]]:
     cfg = run.config
     if not cfg.get("reward"):
         return []
+    resolved = run.path / "reward_schedule.json"  # the starts the run had (plateau stages)
+    if resolved.exists():
+        stages = json.loads(resolved.read_text())["stages"]
+        return [(str(name), int(start)) for name, start in stages if start is not None]
     try:
-        return list(RewardSchedule.parse(str(cfg["reward"]), int(cfg.get("interactions", 0))).stages)
+        schedule = RewardSchedule.parse(str(cfg["reward"]), int(cfg.get("interactions", 0)))
     except ValueError:
         return []
+    return [(name, start) for k, (name, start) in enumerate(schedule.stages) if k not in schedule.on_plateau]
 
 
 def load_run(path: str | Path) -> Run:

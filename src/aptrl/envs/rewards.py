@@ -100,39 +100,77 @@ def reward_fn(name: str, constants: GSConstants | None = None) -> Callable[[Phys
     return lambda p: fn(p, constants)
 
 
+NEVER = 2**62
+"""Start of a plateau stage with no latest start: it begins only on a plateau."""
+
+
 @dataclass(frozen=True)
 class RewardSchedule:
     """GSLF (paper section 4.2.2): a sequence of reward stages switching at interaction counts.
 
-    ``stages`` is ``((name, start_interactions), ...)`` with the first start at 0.
+    ``stages`` is ``((name, start_interactions), ...)`` with the first start at 0. A stage in
+    ``on_plateau`` (indices) begins earlier than its start when the evaluated return of the
+    stage before it stops improving (:class:`PlateauTracker`); its start is then the
+    latest it may begin (:data:`NEVER`: no latest).
     """
 
     stages: tuple[tuple[str, int], ...]
+    on_plateau: frozenset[int] = frozenset()
 
     @staticmethod
     def parse(spec: str, total_interactions: int) -> RewardSchedule:
-        """``thrust`` (one stage), ``gs:0,lf:40000`` (stages), or ``gslf`` (the paper's two
-        stages: r_GS for the first half of training, r_LF for the second)."""
+        """``thrust`` (one stage), ``gs:0,lf:40000`` (stages), ``gslf`` (the paper's two
+        stages: r_GS for the first half of training, r_LF for the second), or a stage that
+        begins when the return of the one before stops improving: ``gs:0,lf:plateau``
+        (``lf:plateau:45000``: at 45000 interactions at the latest)."""
         text = spec.strip()
         if text == "gslf":
             text = f"gs:0,lf:{total_interactions // 2}"
         stages = []
-        for part in text.split(","):
+        plateau = set()
+        for k, part in enumerate(text.split(",")):
             name, _, start = part.strip().partition(":")
             if name not in REWARDS:
                 raise ValueError(f"reward: unknown reward {name!r} in {spec!r}; choose from {', '.join(REWARDS)}, gslf")
+            if start.startswith("plateau"):
+                if k == 0:
+                    raise ValueError(f"reward: the first stage cannot begin on a plateau, got {spec!r}")
+                plateau.add(k)
+                _, _, start = start.partition("plateau")
+                start = start.lstrip(":")
+                if not start:
+                    stages.append((name, NEVER))
+                    continue
             try:
                 stages.append((name, int(float(start)) if start else 0))
             except ValueError as exc:
                 raise ValueError(f"reward: bad stage start {start!r} in {spec!r}") from exc
         starts = [s for _, s in stages]
-        if starts[0] != 0 or starts != sorted(starts) or len(set(starts)) != len(starts):
+        if starts[0] != 0 or starts != sorted(starts) or len(set(s for s in starts if s != NEVER)) != len(
+            [s for s in starts if s != NEVER]
+        ):
             raise ValueError(f"reward: stage starts must begin at 0 and increase, got {spec!r}")
-        return RewardSchedule(tuple(stages))
+        if starts.count(NEVER) > 1 or (NEVER in starts and starts[-1] != NEVER):
+            raise ValueError(f"reward: only the last stage may begin on a plateau with no latest start, got {spec!r}")
+        return RewardSchedule(tuple(stages), frozenset(plateau))
 
     def spec(self) -> str:
         """The schedule as ``parse`` reads it, with absolute starts (``gs:0,lf:40000``)."""
-        return ",".join(f"{name}:{start}" for name, start in self.stages)
+        parts = []
+        for k, (name, start) in enumerate(self.stages):
+            if k in self.on_plateau:
+                parts.append(f"{name}:plateau" + ("" if start == NEVER else f":{start}"))
+            else:
+                parts.append(f"{name}:{start}")
+        return ",".join(parts)
+
+    def begin_now(self, index: int, interactions: int) -> RewardSchedule:
+        """The schedule with plateau stage ``index`` beginning at ``interactions``."""
+        if index not in self.on_plateau:
+            raise ValueError(f"stage {index} does not begin on a plateau")
+        stages = list(self.stages)
+        stages[index] = (stages[index][0], min(int(interactions), stages[index][1]))
+        return RewardSchedule(tuple(stages), self.on_plateau - {index})
 
     def stage(self, interactions: int) -> int:
         """Index of the stage in force after ``interactions`` inserted transitions."""
@@ -150,3 +188,36 @@ class RewardSchedule:
         for name in self.names():
             keys.update(dict.fromkeys(REQUIRED_KEYS[name]))
         return tuple(keys)
+
+
+@dataclass
+class PlateauTracker:
+    """When a stage's evaluated return has stopped improving: after ``patience``
+    evaluations in a row none of which beat the stage's best by more than
+    ``min_delta * |best|`` (evaluations of weights trained on the stage only)."""
+
+    patience: int = 3
+    min_delta: float = 0.01
+    best: float = float("-inf")
+    since_best: int = 0
+    seen: int = 0
+
+    def observe(self, value: float) -> bool:
+        """Record one evaluation's return; True when the stage has reached its plateau."""
+        if not np.isfinite(value):
+            return False
+        self.seen += 1
+        if self.seen == 1 or value > self.best + self.min_delta * abs(self.best):
+            self.best, self.since_best = float(value), 0
+        else:
+            self.since_best += 1
+        return self.since_best >= self.patience
+
+    def reset(self) -> None:
+        self.best, self.since_best, self.seen = float("-inf"), 0, 0
+
+    def state(self) -> dict[str, float]:
+        return {"best": self.best, "since_best": self.since_best, "seen": self.seen}
+
+    def load(self, state: dict[str, float]) -> None:
+        self.best, self.since_best, self.seen = float(state["best"]), int(state["since_best"]), int(state["seen"])

@@ -178,7 +178,14 @@ class TrainConfig:
     reward: str = ""
     """Reward computed by the learner from the env's physical quantities, replacing the env's own: a name
     (thrust, lf, gs, efficiency_increment, naive_ratio), a GSLF schedule ``gs:0,lf:40000`` (stage starts in
-    interactions; the buffer is relabelled at each switch), or ``gslf`` (gs for the first half, lf after)."""
+    interactions; the buffer is relabelled at each switch), ``gslf`` (gs for the first half, lf after), or a
+    stage that begins when the test return of the one before stops improving: ``gs:0,lf:plateau``
+    (``lf:plateau:45000``: at 45000 at the latest; see ``reward_patience``)."""
+    reward_patience: int = 3
+    """A stage that begins on a plateau (``gs:0,lf:plateau``) begins after this many evaluations
+    in a row that do not beat the stage before it's best test return by ``reward_min_delta``."""
+    reward_min_delta: float = 0.01
+    """Smallest improvement, relative to the best test return's magnitude, that counts (plateau stages)."""
     reward_constants: dict[str, float] = field(default_factory=dict)
     """Constants c1..c4 of r_GS as a JSON object or the path of ``calibration.json`` written by
     ``aptrl calibrate`` (missing ones: the paper's values)."""
@@ -280,7 +287,14 @@ class TrainConfig:
             from aptrl.envs.rewards import GSConstants, RewardSchedule
 
             try:
-                RewardSchedule.parse(self.reward, self.interactions)
+                schedule = RewardSchedule.parse(self.reward, self.interactions)
                 GSConstants(**self.reward_constants)
             except (ValueError, TypeError) as exc:
                 raise ConfigError(f"reward: {exc}") from exc
+            if schedule.on_plateau and not (self.eval.every > 0 or self.eval.every_seconds > 0):
+                raise ConfigError(f"reward {self.reward!r} begins a stage on a plateau of the test return, "
+                                  f"which needs periodic evaluations (eval.every or eval.every_seconds > 0)")
+        if self.reward_patience < 1:
+            raise ConfigError(f"reward_patience must be >= 1 evaluation, got {self.reward_patience}")
+        if not (self.reward_min_delta >= 0 and math.isfinite(self.reward_min_delta)):
+            raise ConfigError(f"reward_min_delta must be a finite number >= 0, got {self.reward_min_delta}")

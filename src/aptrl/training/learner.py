@@ -23,7 +23,7 @@ import torch
 
 from aptrl.agents import config_class, make_agent
 from aptrl.config import from_dict
-from aptrl.envs.rewards import GSConstants, RewardSchedule, reward_fn
+from aptrl.envs.rewards import GSConstants, PlateauTracker, RewardSchedule, reward_fn
 from aptrl.replay.buffer import ReplayBuffer
 from aptrl.replay.prefetch import BatchPrefetcher, DirectSampler, batch_source
 from aptrl.training.config import TrainConfig
@@ -82,6 +82,7 @@ class Learner:
         if not cfg.reward:
             return
         self.reward_schedule = RewardSchedule.parse(cfg.reward, cfg.interactions)
+        self.plateau = PlateauTracker(cfg.reward_patience, cfg.reward_min_delta)
         self.reward_constants = GSConstants(**cfg.reward_constants)
         missing = [k for k in self.reward_schedule.required_keys() if k not in self.info.physics_keys]
         if missing:
@@ -100,6 +101,22 @@ class Learner:
         phys = {k: records["physics"][:, i] for i, k in enumerate(keys)}
         records["reward"] = self._reward_fns[self.stage_name()](phys)
 
+    def observe_eval(self, stage: str, test_return: float) -> bool:
+        """An evaluation's test return (under the reward ``stage`` its weights were trained
+        on). If the next stage begins on a plateau and this stage's return has stopped
+        improving, the next stage begins now; True then."""
+        schedule = self.reward_schedule
+        nxt = self.stage + 1
+        if schedule is None or nxt not in schedule.on_plateau or stage != self.stage_name():
+            return False
+        if not self.plateau.observe(test_return):
+            return False
+        self.log(f"the {stage} test return has not improved on {self.plateau.best:.6g} by "
+                 f"{self.cfg.reward_min_delta:g} of its magnitude in {self.plateau.since_best} evaluations")
+        self.reward_schedule = schedule.begin_now(nxt, self.interactions)
+        self._advance_stage()
+        return True
+
     def _advance_stage(self) -> None:
         """Switch reward stage when the interaction count passes its start; relabel the buffer."""
         assert self.reward_schedule is not None
@@ -107,6 +124,7 @@ class Learner:
         if stage == self.stage:
             return
         self.stage = stage
+        self.plateau.reset()
         self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.log(
             f"reward stage {stage}: {self.stage_name()} from {self.interactions} interactions "
@@ -240,6 +258,9 @@ class Learner:
             "updates": self.agent.updates,
             "stage": self.stage,
             "trained_stage": self.trained_stage or "",
+            # a stage that began on a plateau has its start in the schedule, not in the config
+            "reward_schedule": self.reward_schedule.spec() if self.reward_schedule else "",
+            "plateau": self.plateau.state() if self.reward_schedule else {},
             "updates_since_publish": self._updates_since_publish,
             "buffer_rng": repr(self.buffer.rng.bit_generator.state),
             "torch_rng": torch.get_rng_state(),
@@ -260,6 +281,9 @@ class Learner:
         torch.set_rng_state(state["torch_rng"])
         self.stage = int(state["stage"])
         self.trained_stage = state["trained_stage"] or None
+        if self.reward_schedule is not None and state.get("reward_schedule"):
+            self.reward_schedule = RewardSchedule.parse(state["reward_schedule"], self.cfg.interactions)
+            self.plateau.load(state["plateau"])
         self._updates_since_publish = int(state["updates_since_publish"])
         if self.reward_schedule is not None and self.buffer.size:
             self.buffer.relabel(self._reward_fns[self.stage_name()])

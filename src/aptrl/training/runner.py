@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from aptrl.envs.rewards import NEVER
 from aptrl.envs.spec import EnvSpec
 from aptrl.training.backends import LocalBackend
 from aptrl.training.checkpointer import Checkpointer
@@ -195,7 +196,7 @@ class Runner:
             seconds = self.cfg.eval.every_seconds
             # one evaluation per due time; times missed while it was busy are not made up
             self._next_eval_time = (self.telemetry.now() // seconds + 1) * seconds
-        self.telemetry.write_evals(self.evaluator.poll())
+        self.record_evals(self.evaluator.poll())
         if self.evaluator.restarts > evaluator_restarts:
             self.state.evaluator_restarts += self.evaluator.restarts - evaluator_restarts
             log(f"the evaluator process died (exit code {self.evaluator.last_exit}) and was restarted "
@@ -222,10 +223,26 @@ class Runner:
             self.state.evaluator_restarts,
         )
 
+    def record_evals(self, done: list[tuple[EvalRequest, dict[str, float]]]) -> None:
+        """Log finished evaluations and show them to the learner (a reward stage may begin
+        on a plateau of the test return)."""
+        self.telemetry.write_evals(done)
+        for req, summary in done:
+            if self.learner.observe_eval(req.stage, float(summary["test_return"])):
+                self.write_reward_schedule()
+
+    def write_reward_schedule(self) -> None:
+        """``reward_schedule.json``: the stages with the starts they had in this run (a stage
+        that begins on a plateau has its start only here)."""
+        schedule = self.learner.reward_schedule
+        if schedule is not None:
+            self.run_dir.write_json("reward_schedule.json", {"spec": schedule.spec(), "stages": [
+                [name, None if start == NEVER else start] for name, start in schedule.stages]})
+
     def submit_eval(self) -> None:
         learner = self.learner
         if self.cfg.eval.wait:  # every due evaluation runs: finish the one running first
-            self.telemetry.write_evals(self.evaluator.drain())
+            self.record_evals(self.evaluator.drain())
         self.evaluator.submit(
             EvalRequest(
                 index=self.state.eval_index,
@@ -285,6 +302,7 @@ class Runner:
         old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
         telemetry.start_clock(self.state.wall_time, learner.interactions, learner.updates)
         self.run_dir.status("running")
+        self.write_reward_schedule()  # as of the checkpoint, on a resume
         try:
             signal.signal(signal.SIGTERM, _raise_terminate)
             # explicitly: a process started in the background by a shell inherits SIGINT ignored,
@@ -303,7 +321,7 @@ class Runner:
             self.backend.close()
             if self.state.eval_index == 0 or self.state.last_eval_interactions != learner.interactions:
                 self.submit_eval()  # the final policy is always evaluated
-            telemetry.write_evals(self.evaluator.drain())
+            self.record_evals(self.evaluator.drain())
         except (KeyboardInterrupt, _Terminate):
             interrupted = True
             telemetry.log("interrupted: stopping workers and writing a final checkpoint")
