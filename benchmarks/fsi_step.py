@@ -50,6 +50,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.solvers.fsi import REVISION, finray, fluid, ib, poisson, simulation  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation  # noqa: E402
 
@@ -89,18 +90,6 @@ PHASES = [
 
 def sinusoid(t: float, epsilon0: float = 0.004, phi: float = 0.0, f: float = 2.0) -> float:
     return epsilon0 * float(np.sin(2 * np.pi * f * t + phi))
-
-
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or platform.machine()
-    name = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")),
-                platform.machine())
-    flags = next((line for line in out.splitlines() if line.startswith("Flags")), "")
-    extras = [f for f in ("amx_bf16", "amx_tile", "avx512_bf16", "avx512f") if f in flags.split()]
-    return f"{name} ({', '.join(extras) or 'no AVX-512/AMX'})"
 
 
 # -- timing -----------------------------------------------------------------------------------
@@ -317,7 +306,7 @@ def main() -> None:
     subprocess.run([sys.executable, "-c", warm], check=True)
     load_before = os.getloadavg()
     result: dict = {"meta": {
-        "cpu": cpu_name(), "cpus": os.cpu_count(), "python": platform.python_version(),
+        "cpu": cpu_summary(), "cpus": os.cpu_count(), "python": platform.python_version(),
         "numpy": np.__version__, "solver_revision": REVISION, "load_average_before": load_before,
         "command": "python " + " ".join(["benchmarks/fsi_step.py", *sys.argv[1:]]),
         "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],

@@ -42,6 +42,8 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMB
 
 import numpy as np  # noqa: E402
 
+from aptrl.machine import cpu_summary  # noqa: E402
+
 BATCHES = (1, 8, 64)
 
 
@@ -157,17 +159,11 @@ def machine() -> dict[str, str]:
     import numba
     import torch
 
-    cpu = platform.processor()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
     ).stdout.strip()
     return {
-        "cpu": cpu,
+        "cpu": cpu_summary(),
         "threads": "1",
         "python": platform.python_version(),
         "numpy": np.__version__,

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
-import platform
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -35,7 +34,8 @@ import torch
 
 from aptrl.agents import SACConfig, make_agent
 from aptrl.agents.base import Agent
-from aptrl.agents.execution import _cpuinfo_flags, compile_problem, cpu_bf16_matmul, resolve_precision
+from aptrl.agents.execution import compile_problem, cpu_bf16_matmul, resolve_precision
+from aptrl.machine import cpu_flags, cpu_model
 from aptrl.replay.buffer import ReplayBuffer, transition_dtype
 from aptrl.replay.prefetch import batch_source
 from harness import RESULTS, machine, write
@@ -98,15 +98,8 @@ def time_chunk(agent: Agent, buf: ReplayBuffer, v: Variant, n: int) -> float:
 
 
 def cpu_info() -> dict[str, Any]:
-    model = ""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.lower().startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        model = platform.processor()
-    flags = _cpuinfo_flags()
+    model = cpu_model()
+    flags = cpu_flags()
     return {
         "model": model,
         "bf16_matmul": cpu_bf16_matmul(),

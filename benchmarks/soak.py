@@ -21,7 +21,6 @@ import argparse
 import csv
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -30,21 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from aptrl.machine import cpu_flags, cpu_model
 from aptrl.processes import alive
 
 
 def cpu_info() -> dict[str, str | bool]:
-    model, flags = platform.processor(), ""
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in text.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-            if line.startswith("Flags:"):
-                flags = line
-    except OSError:
-        pass
-    return {"model": model, "amx": "amx_tile" in flags, "avx512_bf16": "avx512_bf16" in flags}
+    flags = cpu_flags()
+    return {"model": cpu_model(), "amx": "amx_tile" in flags, "avx512_bf16": "avx512_bf16" in flags}
 
 
 def load_average() -> str:

@@ -13,6 +13,7 @@ import torch
 
 from aptrl.agents import ALGOS, Agent, Batch, SACConfig, config_class, execution, make_agent
 from aptrl.config import from_dict
+from aptrl.machine import cpu_flags, cpu_model
 from aptrl.replay.buffer import ReplayBuffer, transition_dtype
 from aptrl.replay.prefetch import BatchPrefetcher, DirectSampler, batch_source
 
@@ -94,8 +95,9 @@ def test_bf16_is_refused_on_a_cpu_without_bf16_matmul(monkeypatch: pytest.Monkey
 def test_cpu_flags_are_read_from_cpuinfo(tmp_path) -> None:
     path = tmp_path / "cpuinfo"
     path.write_text("processor\t: 0\nmodel name\t: X\nflags\t\t: fpu avx512f avx512_bf16 amx_tile\n\nprocessor\t: 1\n")
-    assert {"avx512_bf16", "amx_tile", "fpu"} <= execution._cpuinfo_flags(str(path))
-    assert execution._cpuinfo_flags(str(tmp_path / "missing")) == frozenset()
+    assert {"avx512_bf16", "amx_tile", "fpu"} <= cpu_flags(str(path))
+    assert cpu_flags(str(tmp_path / "missing")) == frozenset()
+    assert cpu_model(str(path)) == "X"
 
 
 # ---------------------------------------------------------------------------- config errors

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import aptrl
+from aptrl.machine import cpu_summary
 
 
 def git_commit() -> str:
@@ -41,6 +42,7 @@ def provenance() -> dict[str, Any]:
         "torch": torch.__version__,
         "numpy": numpy.__version__,
         "host": platform.node(),
+        "cpu": cpu_summary(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "argv": list(sys.argv),  # the command that made the result (``aptrl report`` shows it)
     }

@@ -25,30 +25,17 @@ import sys
 import warnings
 from collections.abc import Callable, Iterable
 from functools import cache
-from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
 
 from aptrl.agents.config import ADAM_KERNELS, PRECISIONS
+from aptrl.machine import cpu_flags
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 
 # ---------------------------------------------------------------------------- precision
-def _cpuinfo_flags(path: str = "/proc/cpuinfo") -> frozenset[str]:
-    """CPU feature flags of the first processor in ``/proc/cpuinfo`` (empty where unreadable)."""
-    try:
-        text = Path(path).read_text()
-    except OSError:
-        return frozenset()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip().lower() in ("flags", "features"):  # x86 / aarch64
-            return frozenset(value.split())
-    return frozenset()
-
-
 @cache
 def cpu_bf16_matmul() -> str | None:
     """The CPU's bfloat16 matrix-multiply support: ``"AMX-BF16"``, ``"AVX512-BF16"``,
@@ -59,7 +46,7 @@ def cpu_bf16_matmul() -> str | None:
     Read from the kernel's CPU flags; where those are unreadable (not Linux), from
     torch's own CPU feature probes.
     """
-    flags = _cpuinfo_flags()
+    flags = cpu_flags()
     if flags:
         if "amx_bf16" in flags:
             return "AMX-BF16"

@@ -1,0 +1,48 @@
+"""What computer a result came from: the CPU's model and the features that change speed.
+
+Timings are quoted beside the CPU that gave them (these machines vary: some have AMX and
+AVX512-BF16, some do not), so run folders (:mod:`aptrl.provenance`), benchmarks and the
+learner's precision check all read the CPU here.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+#: CPU flags that change what runs fast: bfloat16 matrix units and AVX-512
+SPEED_FLAGS = ("amx_bf16", "amx_tile", "avx512_bf16", "avx512f")
+
+
+def cpu_flags(path: str = "/proc/cpuinfo") -> frozenset[str]:
+    """CPU feature flags of the first processor in ``/proc/cpuinfo`` (empty where unreadable)."""
+    try:
+        text = Path(path).read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip().lower() in ("flags", "features"):  # x86 / aarch64
+            return frozenset(value.split())
+    return frozenset()
+
+
+def cpu_model(path: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name (``/proc/cpuinfo``; elsewhere what :mod:`platform` knows)."""
+    try:
+        for line in Path(path).read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip().lower() in ("model name", "cpu model", "hardware"):
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_summary() -> str:
+    """One line to print beside a figure: model, cores and speed features, e.g.
+    ``Intel(R) Xeon(R) Processor, 2 cores (amx_bf16, amx_tile, avx512_bf16, avx512f)``."""
+    flags = cpu_flags()
+    extras = [f for f in SPEED_FLAGS if f in flags]
+    return f"{cpu_model()}, {os.cpu_count()} cores ({', '.join(extras) or 'no AVX-512/AMX'})"
