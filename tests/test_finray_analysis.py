@@ -294,3 +294,47 @@ def test_trajectory_figure_has_the_papers_tsne_map(finray_run, tmp_path, figure_
     assert np.allclose(contours["r_GS"], (gs - gs.min()) / (gs.max() - gs.min()))
     with pytest.raises(ValueError, match="at least three"):
         fa.tsne_embedding(x[:2])
+
+
+def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
+    """``aptrl paper``: per task, the last evaluations' total thrust and efficiency from rest
+    (and over all test starts) against the baseline's best sinusoids."""
+    from aptrl.analysis.paper import outcome, paper_table
+    from aptrl.cli import main
+
+    thrust_run = tmp_path / "thrust"  # the same episodes read as a thrust run: the other task's row
+    shutil.copytree(finray_run, thrust_run)
+    meta = json.loads((thrust_run / "config.json").read_text())
+    meta["config"]["reward"] = "thrust"
+    (thrust_run / "config.json").write_text(json.dumps(meta))
+
+    text, rows, figure = paper_table([finray_run, thrust_run], baseline_dir, last=3, out=tmp_path / "table")
+    assert [r["task"] for r in rows] == ["thrust", "efficiency"]
+    files = fa.episode_files(load_run(finray_run))
+    last3 = [load_episodes(files[i]) for i in sorted(files)[-3:]]
+    rest_thrust = np.mean([eps[0]["physics"]["thrust"].sum() for eps in last3])
+    periodic_eta = np.mean([eps[1]["physics"]["efficiency"][-1] for eps in last3])
+    best = fa.read_baseline(baseline_dir)
+    thrust_row, eff_row = rows
+    assert thrust_row["rest"]["mean"] == pytest.approx(rest_thrust) and thrust_row["rest"]["n"] == 1
+    assert thrust_row["gain"]["mean"] == pytest.approx(rest_thrust / best.cases["thrust"]["total_thrust"] - 1)
+    assert thrust_row["sinusoid"] == best.cases["thrust"]["total_thrust"]
+    assert eff_row["sinusoid"] == best.cases["efficiency"]["efficiency"]
+    assert eff_row["per_run"][0]["starts"] == ["rest", "periodic 0.01"]
+    assert eff_row["per_run"][0]["efficiency"][1] == pytest.approx(periodic_eta)
+    assert "| max thrust: total thrust | 3.268e+04 N s (+86.6 %)" in text and "29.84 %" in text
+    assert (tmp_path / "table" / "paper_table.md").read_text() == text
+    assert json.loads((tmp_path / "table" / "paper_table.json").read_text())[0]["task"] == "thrust"
+    assert figure is not None and figure.stat().st_size > 10_000
+    assert main(["paper", str(finray_run), "--baseline", str(baseline_dir)]) == 0
+
+    # fewer complete evaluations than asked for: the mean is over those there are
+    assert outcome(load_run(finray_run), last=100).used == outcome(load_run(finray_run), last=100).interactions
+    # a folder of another env, or with no complete evaluation, is refused by name
+    bare = tmp_path / "no_episodes"
+    shutil.copytree(finray_run, bare)
+    shutil.rmtree(bare / "episodes")
+    (bare / "episodes").mkdir()
+    with pytest.raises(ValueError, match="no complete test evaluation"):
+        outcome(load_run(bare))
+    assert main(["paper", str(bare), "--baseline", str(baseline_dir)]) == 2

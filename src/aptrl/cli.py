@@ -260,6 +260,30 @@ def cmd_replay(argv: list[str]) -> int:
     return 0
 
 
+def cmd_paper(argv: list[str]) -> int:
+    from pathlib import Path
+
+    from aptrl.analysis.paper import paper_table
+
+    p = argparse.ArgumentParser(
+        prog="aptrl paper",
+        description="The paper's two fin-ray claims (maximum thrust, maximum efficiency with GSLF) side by side "
+        "with fin-ray run folders: per task the mean and spread over the runs (seeds) of the test total thrust "
+        "and efficiency over each run's last evaluations, from rest (the baseline's start) and over all test "
+        "starts, against the baseline's best sinusoids. Prints a Markdown table.",
+    )
+    p.add_argument("runs", nargs="+", help="fin-ray run folders (thrust and efficiency runs may be mixed)")
+    p.add_argument("--baseline", required=True, help="the baseline folder (aptrl baseline)")
+    p.add_argument("--last", type=int, default=3, help="evaluations at the end of each run to average (default 3)")
+    p.add_argument("--out", help="folder for paper_table.md, paper_table.json and paper_learning.png")
+    args = p.parse_args(argv)
+    text, _, figure = paper_table(args.runs, args.baseline, args.last, Path(args.out) if args.out else None)
+    print(text, end="")
+    if figure is not None:
+        print(figure)
+    return 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent (ST, SPT or APT) on an environment"),
     "resume": (cmd_resume, "continue an interrupted run from its checkpoint"),
@@ -267,6 +291,7 @@ COMMANDS = {
     "calibrate": (cmd_calibrate, "r_GS constants from a baseline"),
     "report": (cmd_report, "figures and an HTML page from run folders"),
     "replay": (cmd_replay, "re-run a fin-ray test episode: vorticity and ray shapes"),
+    "paper": (cmd_paper, "the paper's fin-ray claims side by side with run folders"),
 }
 
 

@@ -1,0 +1,290 @@
+"""The paper's two fin-ray claims side by side with run folders (``aptrl paper``).
+
+The paper (section 4.1-4.2, and its conclusion) reports:
+
+- maximum thrust: after 6e4 interactions the APT-trained SAC policy gives a total thrust of
+  3.2682e4 against 1.7519e4 for the best sinusoid of its grid search (+86.6 %);
+- maximum efficiency: GSLF finds a policy of 29.23 % efficiency against 29.84 % for the
+  most efficient sinusoid.
+
+A run's outcome is read from its test episodes (``episodes/eval_*.npz``), not from
+``eval.csv``'s means, because the fin ray is tested from several fixed starts
+(``eval.reset_options``) and only the start from rest is the one the sinusoidal baseline
+is run from. Per run: the mean over its last ``last`` complete evaluations (no failed
+episode) of the total thrust sum C_T and the episode efficiency eta, from rest and over
+all starts. Per task: the mean and the spread (sample standard deviation and range) of
+those over the runs (seeds), against the baseline's best sinusoids and the unactuated ray.
+
+The paper's thrust is in its own units (N s); ours is the sum of thrust coefficients over
+the episode, so thrust is compared as the gain over each one's best sinusoid.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aptrl.analysis.finray import Baseline, check_baseline, comparison_case, episode_files, is_finray
+from aptrl.analysis.plotting import pyplot, save_figure
+from aptrl.analysis.runs import Run, load_episodes, reward_stages
+
+#: the paper's numbers (thrust in the paper's units, N s; efficiency as a fraction)
+PAPER = {
+    "thrust": {"rl": 3.2682e4, "sinusoid": 1.7519e4, "interactions": 60_000},
+    "efficiency": {"rl": 0.2923, "sinusoid": 0.2984, "interactions": 60_000},
+}
+
+
+@dataclass
+class Outcome:
+    """One run's result: per evaluation and test start the total thrust and efficiency,
+    and the means over its last complete evaluations."""
+
+    run: Run
+    task: str
+    """``thrust`` or ``efficiency`` (:func:`comparison_case`)."""
+    interactions: list[int]
+    """Interactions at each complete evaluation, in order."""
+    thrust: np.ndarray
+    """Total thrust sum C_T, shape (evaluations, starts)."""
+    efficiency: np.ndarray
+    """Episode efficiency eta (the running value at the last step), shape (evaluations, starts)."""
+    starts: list[str]
+    """A label of each test start (``rest``, ``periodic 1``, ...)."""
+    last: int
+    used: list[int] = field(default_factory=list)
+    """Interactions of the evaluations the means are over."""
+
+    def mean(self, quantity: str, start: int | None = 0) -> float:
+        """Mean over the last evaluations of ``quantity`` (thrust or efficiency) from test start
+        ``start`` (0: from rest), or over all starts (None)."""
+        values = self.thrust if quantity == "thrust" else self.efficiency
+        tail = values[-self.last:]
+        if tail.size == 0:
+            return math.nan
+        return float(tail.mean() if start is None else tail[:, start].mean())
+
+    @property
+    def seed(self) -> int:
+        return int(self.run.config.get("seed", 0))
+
+    @property
+    def wall_time(self) -> float:
+        return float(self.run.status.get("wall_time", math.nan))
+
+    @property
+    def final_interactions(self) -> int:
+        return int(self.run.status.get("interactions", self.interactions[-1] if self.interactions else 0))
+
+
+def _start_label(options: dict[str, Any]) -> str:
+    if options.get("start", "rest") == "rest":
+        return "rest"
+    return f"periodic {options.get('periodic_cycles', 'default')}"
+
+
+def outcome(run: Run, last: int = 3) -> Outcome:
+    """The run's total thrust and efficiency per complete evaluation and test start."""
+    if not is_finray(run):
+        raise ValueError(f"{run.path} is not a fin-ray run (its evaluations have no thrust and power)")
+    if last < 1:
+        raise ValueError(f"last must be >= 1 evaluation, got {last}")
+    inter, thrust, eta, labels = [], [], [], None
+    for _, path in episode_files(run).items():
+        episodes = load_episodes(path)
+        if any(ep["failed"] or not len(ep["rewards"]) for ep in episodes):
+            continue
+        these = [_start_label(ep.get("options", {})) for ep in episodes]
+        if labels is None:
+            labels = these
+        elif these != labels:
+            raise ValueError(f"{path}: its test starts {these} differ from the run's first {labels}")
+        with np.load(path, allow_pickle=False) as f:
+            inter.append(int(f["meta_interactions"]))
+        thrust.append([float(ep["physics"]["thrust"].sum()) for ep in episodes])
+        eta.append([float(ep["physics"]["efficiency"][-1]) for ep in episodes])
+    if not inter:
+        raise ValueError(f"{run.path} has no complete test evaluation (episodes/eval_*.npz)")
+    order = np.argsort(inter, kind="stable")
+    out = Outcome(run, comparison_case(run), [inter[i] for i in order], np.asarray(thrust)[order],
+                  np.asarray(eta)[order], labels or [], last)
+    out.used = out.interactions[-last:]
+    return out
+
+
+def _spread(values: Sequence[float]) -> dict[str, float]:
+    v = np.asarray([x for x in values if math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return {"mean": math.nan, "sd": math.nan, "min": math.nan, "max": math.nan, "n": 0}
+    return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+            "min": float(v.min()), "max": float(v.max()), "n": int(v.size)}
+
+
+def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str, Any]]:
+    """One row per task: the seeds' means and spreads against the best sinusoid, unactuated
+    ray and the paper. Thrust rows compare total thrust (gain over the best-thrust sinusoid),
+    efficiency rows the efficiency (against the most efficient one)."""
+    rows = []
+    for task in ("thrust", "efficiency"):
+        group = [o for o in outcomes if o.task == task]
+        if not group:
+            continue
+        for o in group:
+            check_baseline(o.run, baseline)
+        best, still = baseline.cases[task], baseline.cases["unactuated"]
+        key = "total_thrust" if task == "thrust" else "efficiency"
+        quantity = "thrust" if task == "thrust" else "efficiency"
+        rest = _spread([o.mean(quantity, 0) for o in group])
+        every = _spread([o.mean(quantity, None) for o in group])
+        row: dict[str, Any] = {
+            "task": task,
+            "runs": [str(o.run.path) for o in group],
+            "seeds": [o.seed for o in group],
+            "rest": rest,
+            "all_starts": every,
+            "sinusoid": float(best[key]),
+            "sinusoid_case": {"epsilon0": best["epsilon0"], "phi_deg": best["phi_deg"]},
+            "sinusoid_efficiency": float(best["efficiency"]),
+            "unactuated": float(still[key]),
+            "interactions": [o.final_interactions for o in group],
+            "wall_time": [o.wall_time for o in group],
+            "cpu": sorted({str(o.run.meta.get("cpu", "?")) for o in group}),
+            "paper": PAPER[task],
+            "per_run": [
+                {"seed": o.seed, "run": str(o.run.path), "starts": o.starts, "evaluations": o.used,
+                 "thrust": [float(x) for x in o.thrust[-o.last:].mean(axis=0)],
+                 "efficiency": [float(x) for x in o.efficiency[-o.last:].mean(axis=0)],
+                 "interactions": o.final_interactions, "wall_time": o.wall_time}
+                for o in group
+            ],
+        }
+        if task == "thrust":
+            row["gain"] = _spread([o.mean("thrust", 0) / row["sinusoid"] - 1 for o in group])
+            row["efficiency_at_thrust"] = _spread([o.mean("efficiency", 0) for o in group])
+            row["paper_gain"] = PAPER["thrust"]["rl"] / PAPER["thrust"]["sinusoid"] - 1
+        else:
+            row["thrust_at_efficiency"] = _spread([o.mean("thrust", 0) for o in group])
+        rows.append(row)
+    return rows
+
+
+def _pm(s: dict[str, float], fmt: str, scale: float = 1.0) -> str:
+    if not s["n"]:
+        return "-"
+    text = f"{s['mean'] * scale:{fmt}}"
+    if s["n"] > 1:
+        text += f" +- {s['sd'] * scale:{fmt}} [{s['min'] * scale:{fmt}}, {s['max'] * scale:{fmt}}]"
+    return text + f" (n={s['n']})"
+
+
+def _hours(seconds: Sequence[float]) -> str:
+    ok = [s for s in seconds if math.isfinite(s)]
+    return f"{np.mean(ok) / 3600:.1f} h each" if ok else "?"
+
+
+def markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The side-by-side table (mean +- sample sd [min, max] over seeds), then one line per run."""
+    head = ("| task | paper RL | paper best sinusoid | our RL (mean +- sd [min, max] over seeds) "
+            "| our best sinusoid | unactuated | interactions | wall time, machine |\n|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for r in rows:
+        inter = sorted(set(r["interactions"]))
+        where = f"{_hours(r['wall_time'])}, {'; '.join(r['cpu'])}"
+        if r["task"] == "thrust":
+            p = r["paper"]
+            lines.append(
+                f"| max thrust: total thrust | {p['rl']:.4g} N s (+{r['paper_gain'] * 100:.1f} %) "
+                f"| {p['sinusoid']:.4g} N s "
+                f"| sum C_T {_pm(r['rest'], '.1f')}; gain {_pm(r['gain'], '+.1f', 100)} % "
+                f"| sum C_T {r['sinusoid']:.1f} | {r['unactuated']:.1f} | {', '.join(map(str, inter))} | {where} |")
+            lines.append(
+                f"| max thrust: efficiency at that thrust | - | - | {_pm(r['efficiency_at_thrust'], '.1f', 100)} % "
+                f"| {r['sinusoid_efficiency'] * 100:.1f} % | - | | |")
+        else:
+            p = r["paper"]
+            lines.append(
+                f"| max efficiency (GSLF): efficiency | {p['rl'] * 100:.2f} % | {p['sinusoid'] * 100:.2f} % "
+                f"| {_pm(r['rest'], '.1f', 100)} % | {r['sinusoid'] * 100:.1f} % | {r['unactuated'] * 100:.1f} % "
+                f"| {', '.join(map(str, inter))} | {where} |")
+    lines.append("")
+    lines.append("| task | seed | test start | sum C_T | efficiency | evaluations (interactions) |")
+    lines.append("|---|---|---|---|---|---|")
+    for r in rows:
+        for pr in r["per_run"]:
+            for k, start in enumerate(pr["starts"]):
+                lines.append(f"| {r['task']} | {pr['seed']} | {start} | {pr['thrust'][k]:.1f} "
+                             f"| {pr['efficiency'][k] * 100:.1f} % | {', '.join(map(str, pr['evaluations']))} |")
+    return "\n".join(lines) + "\n"
+
+
+def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) -> Path:
+    """Per task, the test total thrust (thrust task) or efficiency (GSLF) from rest against
+    interactions, one line per seed and their mean, with the best sinusoid and the
+    unactuated ray; GSLF's stage switches are marked."""
+    plt = pyplot()
+    tasks = [t for t in ("thrust", "efficiency") if any(o.task == t for o in outcomes)]
+    if not tasks:
+        raise ValueError("no fin-ray outcome to draw")
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.0), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        group = [o for o in outcomes if o.task == task]
+        quantity, key = ("thrust", "total_thrust") if task == "thrust" else ("efficiency", "efficiency")
+        scale = 1.0 if task == "thrust" else 100.0
+        grid = sorted({i for o in group for i in o.interactions})
+        for o in group:
+            y = (o.thrust if task == "thrust" else o.efficiency)[:, 0] * scale
+            ax.plot(o.interactions, y, lw=0.9, alpha=0.6, marker="o", ms=3, label=f"seed {o.seed}")
+            for start in range(1, len(o.starts)):
+                yy = (o.thrust if task == "thrust" else o.efficiency)[:, start] * scale
+                ax.plot(o.interactions, yy, lw=0.5, alpha=0.3, ls=":", color=ax.get_lines()[-1].get_color())
+        if len(group) > 1:
+            common = [i for i in grid if all(i in o.interactions for o in group)]
+            if common:
+                mean = [np.mean([(o.thrust if task == "thrust" else o.efficiency)[o.interactions.index(i), 0]
+                                 for o in group]) * scale for i in common]
+                ax.plot(common, mean, color="k", lw=2, label=f"mean of {len(group)} seeds")
+        ax.axhline(float(baseline.cases[task][key]) * scale, color="tab:red", ls="--", lw=1.2,
+                   label=f"best {task} sinusoid")
+        ax.axhline(float(baseline.cases["unactuated"][key]) * scale, color="0.5", ls="--", lw=1.0, label="unactuated")
+        for name, start in reward_stages(group[0].run)[1:]:
+            ax.axvline(start, color="0.3", lw=0.8, ls="-.")
+            ax.text(start, ax.get_ylim()[1], f" {name}", va="top", fontsize=8)
+        ax.set_xlabel("interactions")
+        ax.set_ylabel("total thrust sum C_T (test, from rest)" if task == "thrust"
+                      else "efficiency % (test, from rest)")
+        ax.set_title(f"{'maximum thrust' if task == 'thrust' else 'maximum efficiency (GSLF)'}: "
+                     f"{group[0].run.label}, {len(group)} seed(s)", fontsize=10)
+        ax.legend(fontsize=7)
+    cpus = sorted({str(o.run.meta.get("cpu", "?")) for o in outcomes})
+    fig.suptitle(f"fin ray at the paper's budget; dotted: periodic test starts. {'; '.join(cpus)}", fontsize=8)
+    return save_figure(fig, out)
+
+
+def paper_table(paths: Sequence[str | Path], baseline_dir: str | Path, last: int = 3,
+                out: Path | None = None) -> tuple[str, list[dict[str, Any]], Path | None]:
+    """Markdown table and rows for the runs at ``paths``; with ``out`` (a folder) also
+    ``paper_table.md``, ``paper_table.json`` and ``paper_learning.png`` there."""
+    from aptrl.analysis.finray import read_baseline
+    from aptrl.analysis.runs import load_run
+
+    baseline = read_baseline(baseline_dir)
+    outcomes = [outcome(load_run(p), last) for p in paths]
+    rows = task_rows(outcomes, baseline)
+    text = markdown(rows)
+    figure = None
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "paper_table.md").write_text(text)
+        (out / "paper_table.json").write_text(json.dumps(rows, indent=2) + "\n")
+        try:
+            figure = learning_figure(outcomes, baseline, out / "paper_learning.png")
+        except RuntimeError:  # no matplotlib: the table still stands
+            figure = None
+    return text, rows, figure
