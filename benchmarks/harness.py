@@ -85,7 +85,11 @@ def machine() -> dict[str, Any]:
 
     import torch
 
+    from aptrl.machine import cpu_summary
+
     return {
+        "cpu": cpu_summary(),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "torch": torch.__version__,

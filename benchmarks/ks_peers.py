@@ -1,0 +1,289 @@
+"""Wall time to a test return on plain ``aptrl/KS-v0``: aptrl ST and APT-2 (fp32 and bf16)
+against Stable-Baselines3's SAC, several seeds each, one run after another on this machine.
+
+    pip install -e '.[peers,plots]'
+    python benchmarks/ks_peers.py [--minutes 12] [--seeds 0,1,2] [--variants st-fp32,st-bf16,apt2-fp32,apt2-bf16,sb3]
+                                  [--eval-seconds 30] [--runs runs/ks_peers] [--reuse]
+
+The paper's KS regime (its solver's step cost, simulated: about 35 ms, lognormal sigma 0.5),
+ST, SPT-4 and APT-4 at equal wall time, with the same script:
+
+    python benchmarks/ks_peers.py --variants st-fp32,spt4-fp32,apt4-fp32 --step-cost 0.035 --sigma 0.5 \
+        --minutes 20 --name ks_regime --runs runs/ks_regime
+
+A variant is ``STRATEGY-PRECISION`` (``st``, ``sptN`` or ``aptN`` with N workers; ``fp32`` or
+``bf16``) or ``sb3``.
+
+Every variant has the same agent: SAC, actor and critics 2 x 512 ReLU, gamma 0.99,
+tau 0.005, batch 256, learning rates 3e-4, learned temperature with target entropy
+-act_dim, 1000 uniformly random steps before the policy acts and before the first update,
+and one update per interaction (aptrl: ``--schedule.max-utd 1``; SB3: ``train_freq=1,
+gradient_steps=1``). Each run trains for ``--minutes`` of wall time.
+
+Evaluation: every ``--eval-seconds`` of training wall time, the deterministic policy on the
+same 4 fixed test starts (``KS-v0`` reset seeds 1000000..1000003, aptrl's ``eval.seed``).
+aptrl evaluates in its own process while training goes on; SB3 evaluates inside its
+training loop, so its clock is stopped while it evaluates (SB3 is not charged for the
+evaluations). An evaluation's time is the training wall time of the weights it tests.
+
+Time to target: the first evaluation at or above -350, -300 and -250; "not reached" within
+the budget counts as missing (the mean over seeds is then over the seeds that reached it,
+and the count says how many did).
+
+Writes ``results/ks_peers.csv`` (every evaluation), ``results/ks_peers.json`` (times to
+target per run and their means, the ratios the issue names) and ``results/ks_peers.png``.
+Run folders (aptrl's, SB3's evaluation log) go to ``--runs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness import RESULTS, machine
+
+TARGETS = (-350.0, -300.0, -250.0)
+VARIANTS = ("st-fp32", "st-bf16", "apt2-fp32", "apt2-bf16", "sb3")  # the default set
+EVAL_SEED = 1_000_000
+LEARNING_STARTS = 1000
+
+
+# ----------------------------------------------------------------------------- one run each
+def check_variant(variant: str) -> str | None:
+    """Why ``variant`` is not one this script runs (None if it is)."""
+    if variant == "sb3":
+        return None
+    strategy, _, precision = variant.partition("-")
+    if precision not in ("fp32", "bf16"):
+        return f"{variant!r}: precision must be fp32 or bf16"
+    if strategy != "st" and not (strategy[:3] in ("spt", "apt") and strategy[3:].isdigit() and int(strategy[3:]) > 0):
+        return f"{variant!r}: strategy must be st, sptN or aptN"
+    return None
+
+
+def run_aptrl(variant: str, seed: int, minutes: float, eval_seconds: float, out: Path,
+              step_cost: float = 0.0, sigma: float = 0.0) -> None:
+    strategy, precision = variant.split("-")
+    workers = ["--strategy", "st"] if strategy == "st" else ["--strategy", strategy[:3], "--workers", strategy[3:]]
+    if step_cost:
+        workers += ["--step-cost", str(step_cost), "--step-cost-sigma", str(sigma)]
+    cli = [sys.executable, "-c", "from aptrl.cli import main; raise SystemExit(main())"]
+    cmd = [*cli, "train", "ks", *workers, "--interactions", "100000000",
+           "--time-limit", str(60 * minutes), "--agent.precision", precision, "--schedule.max-utd", "1",
+           "--schedule.learning-starts", str(LEARNING_STARTS), "--schedule.random-steps", str(LEARNING_STARTS),
+           "--eval.every-seconds", str(eval_seconds), "--eval.episodes", "4", "--eval.seed", str(EVAL_SEED),
+           "--eval.save-episodes", "false", "--seed", str(seed), "--out", str(out), "--progress", "false"]
+    subprocess.run(cmd, check=True)
+
+
+def run_sb3(seed: int, minutes: float, eval_seconds: float, out: Path) -> None:
+    """SB3's SAC on KS-v0 in this process; ``out/eval.csv`` like aptrl's."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    import aptrl  # noqa: F401  (registers the envs)
+
+    torch.set_num_threads(os.cpu_count() or 1)  # one process: learner and env take turns on every core
+    out.mkdir(parents=True, exist_ok=True)
+    env = gym.make("aptrl/KS-v0")
+    test_env = gym.make("aptrl/KS-v0")
+    budget = 60.0 * minutes
+
+    class Clocked(BaseCallback):
+        """Evaluate every ``eval_seconds`` of training time (clock stopped while evaluating)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.start = time.perf_counter()
+            self.paused = 0.0
+            self.next_eval = eval_seconds
+            self.rows: list[dict[str, Any]] = []
+
+        def train_time(self) -> float:
+            return time.perf_counter() - self.start - self.paused
+
+        def evaluate(self, t: float) -> None:
+            t0 = time.perf_counter()
+            returns = []
+            for j in range(4):
+                obs, _ = test_env.reset(seed=EVAL_SEED + j)
+                total, done = 0.0, False
+                while not done:
+                    action, _ = self.model.predict(obs, deterministic=True)
+                    obs, r, terminated, truncated, _ = test_env.step(action)
+                    total += float(r)
+                    done = terminated or truncated
+                returns.append(total)
+            self.paused += time.perf_counter() - t0
+            updates = int(getattr(self.model, "_n_updates", 0))
+            self.rows.append({"wall_time": t, "interactions": self.num_timesteps, "updates": updates,
+                              "test_return": float(np.mean(returns)), "eval_seconds": time.perf_counter() - t0})
+            print(f"  sb3 seed {seed}: t {t:.0f} s, {self.num_timesteps} interactions, "
+                  f"return {np.mean(returns):.1f}", flush=True)
+
+        def _on_step(self) -> bool:
+            t = self.train_time()
+            if t >= self.next_eval:
+                self.evaluate(t)
+                self.next_eval = (t // eval_seconds + 1) * eval_seconds
+            return t < budget
+
+    model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=1_000_000, learning_starts=LEARNING_STARTS,
+                batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, ent_coef="auto",
+                policy_kwargs={"net_arch": [512, 512]}, seed=seed, device="cpu", verbose=0)
+    clock = Clocked()
+    model.learn(total_timesteps=10**9, callback=clock)
+    clock.evaluate(clock.train_time())  # the final policy, as aptrl does
+    with (out / "eval.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(clock.rows[0]))
+        w.writeheader()
+        w.writerows(clock.rows)
+    (out / "status.json").write_text(json.dumps({"state": "finished", "wall_time": clock.train_time()}))
+
+
+# ----------------------------------------------------------------------------- analysis
+def read_evals(folder: Path) -> list[dict[str, float]]:
+    with (folder / "eval.csv").open(newline="") as f:
+        return [{k: float(v) for k, v in r.items() if k in ("wall_time", "interactions", "updates", "test_return")}
+                for r in csv.DictReader(f)]
+
+
+def time_to(rows: list[dict[str, float]], target: float) -> float:
+    for r in rows:
+        if r["test_return"] >= target:
+            return r["wall_time"]
+    return math.nan
+
+
+def summarise(evals: dict[tuple[str, int], list[dict[str, float]]]) -> dict[str, Any]:
+    per_run = {f"{v}/seed{s}": {"time_to": {str(t): time_to(rows, t) for t in TARGETS},
+                                "final_return": rows[-1]["test_return"], "updates": rows[-1]["updates"],
+                                "interactions": rows[-1]["interactions"]}
+               for (v, s), rows in evals.items()}
+    variants = sorted({v for v, _ in evals})
+    means: dict[str, Any] = {}
+    for v in variants:
+        runs = [per_run[k] for k in per_run if k.startswith(f"{v}/")]
+        entry: dict[str, Any] = {"runs": len(runs)}
+        for t in TARGETS:
+            times = [r["time_to"][str(t)] for r in runs]
+            reached = [x for x in times if math.isfinite(x)]
+            entry[f"time_to_{t:g}"] = float(np.mean(reached)) if reached else math.nan
+            entry[f"reached_{t:g}"] = f"{len(reached)}/{len(times)}"
+        finals = [r["final_return"] for r in runs]
+        entry["final_return_mean"] = float(np.mean(finals))
+        entry["final_return_sd"] = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
+        entry["updates_mean"] = float(np.mean([r["updates"] for r in runs]))
+        means[v] = entry
+    ratios: dict[str, Any] = {}
+    for v in variants:  # the paper's regime: each strategy's time to -300 over APT's
+        if v.startswith(("st-", "spt")):
+            for apt in (a for a in variants if a.startswith("apt")):
+                ratios[f"{v} / {apt} time to -300"] = means[v]["time_to_-300"] / means[apt]["time_to_-300"]
+    if "sb3" in means:
+        for v in variants:
+            if v != "sb3":
+                ratios[f"{v} / sb3 time to -300"] = means[v]["time_to_-300"] / means["sb3"]["time_to_-300"]
+    if "st-fp32" in means and "apt2-fp32" in means:
+        ratios["apt2-fp32 / st-fp32 updates in the same wall time"] = (
+            means["apt2-fp32"]["updates_mean"] / means["st-fp32"]["updates_mean"])
+    return {"per_run": per_run, "variants": means, "ratios": ratios}
+
+
+def plot(evals: dict[tuple[str, int], list[dict[str, float]]], out: Path, title: str) -> None:
+    from aptrl.analysis.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5))
+    palette = ("tab:blue", "tab:cyan", "tab:red", "tab:orange", "tab:green", "tab:purple", "tab:brown")
+    variants = sorted({v for v, _ in evals})
+    colours = {v: ("0.3" if v == "sb3" else palette[k % len(palette)]) for k, v in enumerate(variants)}
+    for v in variants:
+        seeds = [s for vv, s in evals if vv == v]
+        for k, s in enumerate(seeds):
+            rows = evals[v, s]
+            ax.plot([r["wall_time"] for r in rows], [r["test_return"] for r in rows], color=colours.get(v, "k"),
+                    lw=1.0, alpha=0.8, label=f"{v} ({len(seeds)} seeds)" if k == 0 else None)
+    for t in TARGETS:
+        ax.axhline(t, color="0.7", lw=0.8, ls=":")
+    ax.set_xlabel("training wall time (s)")
+    ax.set_ylabel("test return (mean of 4 fixed starts)")
+    ax.set_ylim(bottom=-700)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    save_figure(fig, out)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--minutes", type=float, default=12.0, help="wall-clock budget of each run")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--eval-seconds", type=float, default=30.0)
+    p.add_argument("--step-cost", type=float, default=0.0, help="simulated mean env step latency in s (aptrl only)")
+    p.add_argument("--sigma", type=float, default=0.0, help="log-space sd of the simulated latency")
+    p.add_argument("--runs", default="runs/ks_peers")
+    p.add_argument("--reuse", action="store_true", help="read finished runs instead of training them again")
+    p.add_argument("--name", default="ks_peers", help="results file stem")
+    p.add_argument("--one", nargs=2, metavar=("VARIANT", "SEED"), help=argparse.SUPPRESS)
+    args = p.parse_args()
+    runs = Path(args.runs)
+    if args.one:  # a child process: one SB3 run
+        variant, seed = args.one
+        run_sb3(int(seed), args.minutes, args.eval_seconds, runs / f"{variant}-seed{seed}")
+        return
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [why for why in map(check_variant, variants) if why]
+    if bad:
+        p.error("; ".join(bad))
+    if args.step_cost and "sb3" in variants:
+        p.error("--step-cost is simulated by aptrl's workers; sb3 has no such option")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    before = machine()
+    evals: dict[tuple[str, int], list[dict[str, float]]] = {}
+    for seed in seeds:  # seeds outermost: a stopped benchmark has every variant of its first seeds
+        for v in variants:
+            folder = runs / f"{v}-seed{seed}"
+            status = folder / "status.json"
+            finished = status.exists() and json.loads(status.read_text()).get("state") == "finished"
+            if not (args.reuse and finished):
+                if folder.exists():
+                    import shutil
+
+                    shutil.rmtree(folder)
+                print(f"{v} seed {seed}: {args.minutes:g} min (load {os.getloadavg()[0]:.2f})", flush=True)
+                if v == "sb3":
+                    subprocess.run([sys.executable, __file__, "--one", v, str(seed), "--minutes", str(args.minutes),
+                                    "--eval-seconds", str(args.eval_seconds), "--runs", str(runs)], check=True)
+                else:
+                    run_aptrl(v, seed, args.minutes, args.eval_seconds, folder, args.step_cost, args.sigma)
+            evals[v, seed] = read_evals(folder)
+    summary = summarise(evals)
+    summary["setup"] = {**vars(args), "targets": TARGETS, "machine_before": before, "machine_after": machine()}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    with (RESULTS / f"{args.name}.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["variant", "seed", "wall_time", "interactions", "updates", "test_return"])
+        for (v, s), rows in evals.items():
+            for r in rows:
+                w.writerow([v, s, r["wall_time"], int(r["interactions"]), int(r["updates"]), r["test_return"]])
+    (RESULTS / f"{args.name}.json").write_text(json.dumps(summary, indent=2) + "\n")
+    cost = f", step cost {args.step_cost:g} s (sigma {args.sigma:g})" if args.step_cost else ""
+    plot(evals, RESULTS / f"{args.name}.png", f"KS-v0, {args.minutes:g} min per run{cost}; {before['cpu']}")
+    print(json.dumps({"variants": summary["variants"], "ratios": summary["ratios"]}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
