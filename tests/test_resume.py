@@ -19,7 +19,7 @@ import torch
 
 from aptrl.processes import alive
 from aptrl.training.checkpointer import Checkpointer, CheckpointError
-from aptrl.training.trainer import check_compatible
+from aptrl.training.trainer import check_compatible, with_defaults
 
 RANDOM_STEPS = 200
 
@@ -180,10 +180,16 @@ def test_segments_are_appended_and_pruned(tmp_path):
 
 
 def test_incompatible_checkpoint_is_refused_naming_the_field(tmp_path):
-    saved = {"env": "aptrl/Target-v0", "agent": {"hidden": [64, 64], "lr_actor": 3e-4}, "interactions": 10}
+    saved = with_defaults({"env": "aptrl/Target-v0", "agent": {"hidden": [64, 64]}, "interactions": 10})
     check_compatible(saved, {**saved, "interactions": 20}, tmp_path)  # a new budget is fine
     with pytest.raises(ValueError, match=r"agent.hidden = \[64, 64\], this run has \[32, 32\]"):
-        check_compatible(saved, {**saved, "agent": {"hidden": [32, 32], "lr_actor": 3e-4}}, tmp_path)
+        check_compatible(saved, {**saved, "agent": {**saved["agent"], "hidden": [32, 32]}}, tmp_path)
+    # a checkpoint from before a field existed ran as its default: it resumes, unless the field is set otherwise
+    old = json.loads(json.dumps(saved))
+    del old["reward_patience"], old["eval"]["wait"], old["agent"]["prefetch"]
+    check_compatible(old, saved, tmp_path)
+    with pytest.raises(ValueError, match="written for eval.wait = False, this run has True"):
+        check_compatible(old, {**saved, "eval": {**saved["eval"], "wait": True}}, tmp_path)
     ck = Checkpointer(tmp_path / "checkpoints", capacity=10)
     ck.save(_fake_state(0), {}, _records(1, 0))
     meta_path = ck.states()[0] / "meta.json"

@@ -147,8 +147,24 @@ def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
     return None if a == b else prefix.rstrip(".")
 
 
+def with_defaults(saved: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config with the fields it does not have (it was written by an aptrl
+    that had not got them, and so ran as their defaults do) set to their defaults."""
+    from aptrl.agents import config_class
+    from aptrl.config import merge
+
+    defaults = to_dict(TrainConfig())
+    try:
+        defaults["agent"] = to_dict(config_class(str(saved.get("algo", "sac")))())
+    except (KeyError, ValueError):
+        pass  # an unknown algo: the comparison names it
+    return merge(defaults, saved)
+
+
 def check_compatible(saved: dict[str, Any], current: dict[str, Any], where: Path) -> None:
-    """Refuse a checkpoint written for another configuration, naming the first field that differs."""
+    """Refuse a checkpoint written for another configuration, naming the first field that differs.
+    Fields newer than the checkpoint count as their defaults (:func:`with_defaults`)."""
+    saved = with_defaults(saved)
     field = _first_difference(saved, current)
     if field is None:
         return
