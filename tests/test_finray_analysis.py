@@ -320,7 +320,8 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     assert thrust_row["gain"]["mean"] == pytest.approx(rest_thrust / best.cases["thrust"]["total_thrust"] - 1)
     assert thrust_row["sinusoid"] == best.cases["thrust"]["total_thrust"]
     assert eff_row["sinusoid"] == best.cases["efficiency"]["efficiency"]
-    assert eff_row["per_run"][0]["starts"] == ["rest", "periodic 0.01"]
+    run0 = eff_row["per_run"][0]
+    assert run0["starts"] == ["rest", "periodic 0.01"] and run0["dropped_evaluations"] == 0
     assert eff_row["per_run"][0]["efficiency"][1] == pytest.approx(periodic_eta)
     assert "| max thrust: total thrust | 3.268e+04 N s (+86.6 %)" in text and "29.84 %" in text
     assert (tmp_path / "table" / "paper_table.md").read_text() == text

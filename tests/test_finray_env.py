@@ -182,3 +182,17 @@ def test_offset_is_bounded():
     assert info["action_increment"] == pytest.approx(0.0)
     with pytest.raises(ValueError, match="epsilon_max"):
         make(epsilon_max=0.0)
+
+
+def test_bad_test_start_options_are_refused_before_the_run(tmp_path):
+    """A typo in eval.reset_options fails at once, naming the entry, not in the evaluator."""
+    from aptrl.config import from_dict
+    from aptrl.training.config import TrainConfig
+    from aptrl.training.trainer import Trainer
+
+    cfg = from_dict(TrainConfig, {"env": "aptrl/FinRay-v0", "env_kwargs": FAST, "strategy": "st", "interactions": 8,
+                                  "out": str(tmp_path / "r"), "progress": False,
+                                  "eval": {"episodes": 2, "reset_options": ({}, {"start": "periodc"})}})
+    with pytest.raises(ValueError, match=r"eval.reset_options\[1\] = \{'start': 'periodc'\} is refused by its reset"):
+        Trainer(cfg)
+    assert not (tmp_path / "r").exists()

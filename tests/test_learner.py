@@ -91,28 +91,42 @@ def test_reward_stages_relabel_by_stage():
 
 
 def test_a_stage_begins_on_a_plateau_of_the_test_return_and_survives_a_resume():
-    learner, _ = make_learner(env="aptrl/ToyPropulsor-v0", reward="thrust:0,lf:plateau", reward_patience=2,
-                              eval={"every": 10})
+    def plateau_learner():
+        return make_learner(env="aptrl/ToyPropulsor-v0", reward="thrust:0,lf:plateau", reward_patience=2,
+                            eval={"every": 10})[0]
+
+    learner = plateau_learner()
     info = learner.info
     r = np.zeros(80, dtype=transition_dtype(info.obs_dim, info.act_dim, len(info.physics_keys)))
     r["physics"][:, 0] = 1.0  # thrust
     r["physics"][:, 1] = 3.0  # power
     learner.ingest(r)
     assert learner.stage_name() == "thrust" and np.allclose(learner.buffer.stored()["reward"], 1.0)
+    # not counted: weights with no update yet (the same return every time), a failed test
+    # episode, an evaluation of another stage's weights
+    assert not any(learner.observe_eval("thrust", 1.0, updates=0) for _ in range(5))
+    assert not learner.observe_eval("thrust", 9.0, updates=5, failed=True)
+    assert not learner.observe_eval("lf", 0.0, updates=5)
     # improving returns, then two that do not beat the best by 1 %: the plateau
-    assert [learner.observe_eval("thrust", v) for v in (1.0, 2.0, 2.01)] == [False, False, False]
-    assert not learner.observe_eval("lf", 0.0)  # an evaluation of another stage's weights is not counted
+    assert [learner.observe_eval("thrust", v, updates=5) for v in (1.0, 2.0, 2.01)] == [False, False, False]
     state = learner.state_dict()
-    assert learner.observe_eval("thrust", 1.5)
+    assert learner.observe_eval("thrust", 1.5, updates=6)
     assert learner.stage_name() == "lf" and learner.reward_schedule.spec() == "thrust:0,lf:80"
     assert np.allclose(learner.buffer.stored()["reward"], 1.0 - 3.0)  # relabelled with r_LF = F - P
     # resumed from before the switch, the tracker goes on where it was
-    b, _ = make_learner(env="aptrl/ToyPropulsor-v0", reward="thrust:0,lf:plateau", reward_patience=2,
-                        eval={"every": 10})
+    b = plateau_learner()
     b.load_state_dict(state, r)
-    assert b.stage_name() == "thrust" and b.observe_eval("thrust", 1.5) and b.stage_name() == "lf"
+    assert b.stage_name() == "thrust" and b.observe_eval("thrust", 1.5, updates=6) and b.stage_name() == "lf"
     # resumed after the switch, the stage begun on the plateau stays in force
-    c, _ = make_learner(env="aptrl/ToyPropulsor-v0", reward="thrust:0,lf:plateau", reward_patience=2,
-                        eval={"every": 10})
+    c = plateau_learner()
     c.load_state_dict(learner.state_dict(), r)
     assert c.stage_name() == "lf" and c.reward_schedule.spec() == "thrust:0,lf:80"
+    # resumed with another reward: that reward's schedule decides
+    d, _ = make_learner(env="aptrl/ToyPropulsor-v0", reward="thrust:0,lf:1000", eval={"every": 10})
+    d.load_state_dict(learner.state_dict(), r)
+    assert d.stage_name() == "thrust" and d.reward_schedule.spec() == "thrust:0,lf:1000"
+    # once the budget is used, a plateau starts nothing (the final policy's evaluation)
+    e, _ = make_learner(env="aptrl/ToyPropulsor-v0", reward="thrust:0,lf:plateau", reward_patience=1,
+                        interactions=80, eval={"every": 10})
+    e.ingest(r)
+    assert not any(e.observe_eval("thrust", 1.0, updates=5) for _ in range(3)) and e.stage_name() == "thrust"

@@ -40,9 +40,21 @@ def cpu_model(path: str = "/proc/cpuinfo") -> str:
     return platform.processor() or platform.machine()
 
 
+def usable_cores() -> int:
+    """Logical CPUs this process may run on (its affinity mask; a container or ``taskset``
+    can allow fewer than the machine has)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
 def cpu_summary() -> str:
-    """One line to print beside a figure: model, cores and speed features, e.g.
+    """One line to print beside a figure: model, usable cores and speed features, e.g.
     ``Intel(R) Xeon(R) Processor, 2 cores (amx_bf16, amx_tile, avx512_bf16, avx512f)``."""
     flags = cpu_flags()
-    extras = [f for f in SPEED_FLAGS if f in flags]
-    return f"{cpu_model()}, {os.cpu_count()} cores ({', '.join(extras) or 'no AVX-512/AMX'})"
+    if not flags:
+        features = "features unknown"
+    else:
+        features = ", ".join(f for f in SPEED_FLAGS if f in flags) or "no AVX-512/AMX"
+    return f"{cpu_model()}, {usable_cores()} cores ({features})"

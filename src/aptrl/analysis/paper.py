@@ -60,15 +60,32 @@ class Outcome:
     last: int
     used: list[int] = field(default_factory=list)
     """Interactions of the evaluations the means are over."""
+    dropped: int = 0
+    """Evaluations left out because a test episode failed (diverged) or was empty."""
 
-    def mean(self, quantity: str, start: int | None = 0) -> float:
+    @property
+    def rest(self) -> int | None:
+        """Index of the test start from rest (the baseline's start), None if there is none."""
+        return self.starts.index("rest") if "rest" in self.starts else None
+
+    def mean(self, quantity: str, start: int | None | str = "rest") -> float:
         """Mean over the last evaluations of ``quantity`` (thrust or efficiency) from test start
-        ``start`` (0: from rest), or over all starts (None)."""
+        ``start`` (an index; ``"rest"``: the start from rest, nan if the run has none), or over
+        all starts (None)."""
         values = self.thrust if quantity == "thrust" else self.efficiency
         tail = values[-self.last:]
+        if start == "rest":
+            start = self.rest
+            if start is None:
+                return math.nan
         if tail.size == 0:
             return math.nan
-        return float(tail.mean() if start is None else tail[:, start].mean())
+        return float(tail.mean() if start is None else tail[:, int(start)].mean())
+
+    def series(self, quantity: str) -> np.ndarray:
+        """``quantity`` per evaluation from rest (nan where the run has no start from rest)."""
+        values = self.thrust if quantity == "thrust" else self.efficiency
+        return values[:, self.rest] if self.rest is not None else np.full(len(values), np.nan)
 
     @property
     def seed(self) -> int:
@@ -83,10 +100,13 @@ class Outcome:
         return int(self.run.status.get("interactions", self.interactions[-1] if self.interactions else 0))
 
 
-def _start_label(options: dict[str, Any]) -> str:
-    if options.get("start", "rest") == "rest":
+def _start_label(options: dict[str, Any], env_kwargs: dict[str, Any]) -> str:
+    """``rest`` or ``periodic C`` (after C unactuated cycles): the reset options over the
+    env's own start (FinRay-v0: ``start``, ``periodic_cycles``, default 2)."""
+    merged = {**env_kwargs, **options}
+    if merged.get("start", "rest") == "rest":
         return "rest"
-    return f"periodic {options.get('periodic_cycles', 'default')}"
+    return f"periodic {float(merged.get('periodic_cycles', 2.0)):g}"
 
 
 def outcome(run: Run, last: int = 3) -> Outcome:
@@ -95,12 +115,14 @@ def outcome(run: Run, last: int = 3) -> Outcome:
         raise ValueError(f"{run.path} is not a fin-ray run (its evaluations have no thrust and power)")
     if last < 1:
         raise ValueError(f"last must be >= 1 evaluation, got {last}")
-    inter, thrust, eta, labels = [], [], [], None
+    inter, thrust, eta, labels, dropped = [], [], [], None, 0
+    env_kwargs = dict(run.config.get("env_kwargs", {}))
     for _, path in episode_files(run).items():
         episodes = load_episodes(path)
         if any(ep["failed"] or not len(ep["rewards"]) for ep in episodes):
+            dropped += 1
             continue
-        these = [_start_label(ep.get("options", {})) for ep in episodes]
+        these = [_start_label(ep.get("options", {}), env_kwargs) for ep in episodes]
         if labels is None:
             labels = these
         elif these != labels:
@@ -113,7 +135,7 @@ def outcome(run: Run, last: int = 3) -> Outcome:
         raise ValueError(f"{run.path} has no complete test evaluation (episodes/eval_*.npz)")
     order = np.argsort(inter, kind="stable")
     out = Outcome(run, comparison_case(run), [inter[i] for i in order], np.asarray(thrust)[order],
-                  np.asarray(eta)[order], labels or [], last)
+                  np.asarray(eta)[order], labels or [], last, dropped=dropped)
     out.used = out.interactions[-last:]
     return out
 
@@ -140,7 +162,7 @@ def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str,
         best, still = baseline.cases[task], baseline.cases["unactuated"]
         key = "total_thrust" if task == "thrust" else "efficiency"
         quantity = "thrust" if task == "thrust" else "efficiency"
-        rest = _spread([o.mean(quantity, 0) for o in group])
+        rest = _spread([o.mean(quantity) for o in group])
         every = _spread([o.mean(quantity, None) for o in group])
         row: dict[str, Any] = {
             "task": task,
@@ -160,16 +182,17 @@ def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str,
                 {"seed": o.seed, "run": str(o.run.path), "starts": o.starts, "evaluations": o.used,
                  "thrust": [float(x) for x in o.thrust[-o.last:].mean(axis=0)],
                  "efficiency": [float(x) for x in o.efficiency[-o.last:].mean(axis=0)],
-                 "interactions": o.final_interactions, "wall_time": o.wall_time}
+                 "interactions": o.final_interactions, "wall_time": o.wall_time,
+                 "dropped_evaluations": o.dropped}
                 for o in group
             ],
         }
         if task == "thrust":
-            row["gain"] = _spread([o.mean("thrust", 0) / row["sinusoid"] - 1 for o in group])
-            row["efficiency_at_thrust"] = _spread([o.mean("efficiency", 0) for o in group])
+            row["gain"] = _spread([o.mean("thrust") / row["sinusoid"] - 1 for o in group])
+            row["efficiency_at_thrust"] = _spread([o.mean("efficiency") for o in group])
             row["paper_gain"] = PAPER["thrust"]["rl"] / PAPER["thrust"]["sinusoid"] - 1
         else:
-            row["thrust_at_efficiency"] = _spread([o.mean("thrust", 0) for o in group])
+            row["thrust_at_efficiency"] = _spread([o.mean("thrust") for o in group])
         rows.append(row)
     return rows
 
@@ -213,13 +236,14 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
                 f"| {_pm(r['rest'], '.1f', 100)} % | {r['sinusoid'] * 100:.1f} % | {r['unactuated'] * 100:.1f} % "
                 f"| {', '.join(map(str, inter))} | {where} |")
     lines.append("")
-    lines.append("| task | seed | test start | sum C_T | efficiency | evaluations (interactions) |")
-    lines.append("|---|---|---|---|---|---|")
+    lines.append("| task | seed | test start | sum C_T | efficiency | evaluations (interactions) | left out (failed) |")
+    lines.append("|---|---|---|---|---|---|---|")
     for r in rows:
         for pr in r["per_run"]:
             for k, start in enumerate(pr["starts"]):
                 lines.append(f"| {r['task']} | {pr['seed']} | {start} | {pr['thrust'][k]:.1f} "
-                             f"| {pr['efficiency'][k] * 100:.1f} % | {', '.join(map(str, pr['evaluations']))} |")
+                             f"| {pr['efficiency'][k] * 100:.1f} % | {', '.join(map(str, pr['evaluations']))} "
+                             f"| {pr['dropped_evaluations']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -238,23 +262,26 @@ def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) 
         scale = 1.0 if task == "thrust" else 100.0
         grid = sorted({i for o in group for i in o.interactions})
         for o in group:
-            y = (o.thrust if task == "thrust" else o.efficiency)[:, 0] * scale
-            ax.plot(o.interactions, y, lw=0.9, alpha=0.6, marker="o", ms=3, label=f"seed {o.seed}")
-            for start in range(1, len(o.starts)):
-                yy = (o.thrust if task == "thrust" else o.efficiency)[:, start] * scale
-                ax.plot(o.interactions, yy, lw=0.5, alpha=0.3, ls=":", color=ax.get_lines()[-1].get_color())
+            line, = ax.plot(o.interactions, o.series(quantity) * scale, lw=0.9, alpha=0.6, marker="o", ms=3,
+                            label=f"seed {o.seed}")
+            values = o.thrust if task == "thrust" else o.efficiency
+            for start in range(len(o.starts)):
+                if start != o.rest:
+                    ax.plot(o.interactions, values[:, start] * scale, lw=0.5, alpha=0.3, ls=":",
+                            color=line.get_color())
+            for name, start in reward_stages(o.run)[1:]:  # each seed's own switch (plateau stages differ)
+                ax.axvline(start, color=line.get_color(), lw=0.8, ls="-.")
+                ax.annotate(f" {name}", (start, 1.0), xycoords=("data", "axes fraction"), va="top", fontsize=7,
+                            color=line.get_color())
         if len(group) > 1:
             common = [i for i in grid if all(i in o.interactions for o in group)]
             if common:
-                mean = [np.mean([(o.thrust if task == "thrust" else o.efficiency)[o.interactions.index(i), 0]
-                                 for o in group]) * scale for i in common]
+                mean = [np.mean([o.series(quantity)[o.interactions.index(i)] for o in group]) * scale
+                        for i in common]
                 ax.plot(common, mean, color="k", lw=2, label=f"mean of {len(group)} seeds")
         ax.axhline(float(baseline.cases[task][key]) * scale, color="tab:red", ls="--", lw=1.2,
                    label=f"best {task} sinusoid")
         ax.axhline(float(baseline.cases["unactuated"][key]) * scale, color="0.5", ls="--", lw=1.0, label="unactuated")
-        for name, start in reward_stages(group[0].run)[1:]:
-            ax.axvline(start, color="0.3", lw=0.8, ls="-.")
-            ax.text(start, ax.get_ylim()[1], f" {name}", va="top", fontsize=8)
         ax.set_xlabel("interactions")
         ax.set_ylabel("total thrust sum C_T (test, from rest)" if task == "thrust"
                       else "efficiency % (test, from rest)")

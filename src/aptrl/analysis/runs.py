@@ -61,15 +61,24 @@ def reward_stages(run: Run) -> list[tuple[str, int]]:
     cfg = run.config
     if not cfg.get("reward"):
         return []
+    # a stage that had not begun when the run stopped (a latest start not reached) is left out
+    reached = run.status.get("interactions")
+    if reached is None and "interactions" in run.metrics and len(run.metrics["interactions"]):
+        reached = int(run.metrics["interactions"][-1])
+
+    def begun(start: int | None) -> bool:
+        return start is not None and (reached is None or start <= int(reached))
+
     resolved = run.path / "reward_schedule.json"  # the starts the run had (plateau stages)
     if resolved.exists():
         stages = json.loads(resolved.read_text())["stages"]
-        return [(str(name), int(start)) for name, start in stages if start is not None]
+        return [(str(name), int(start)) for name, start in stages if begun(start)]
     try:
         schedule = RewardSchedule.parse(str(cfg["reward"]), int(cfg.get("interactions", 0)))
     except ValueError:
         return []
-    return [(name, start) for k, (name, start) in enumerate(schedule.stages) if k not in schedule.on_plateau]
+    return [(name, start) for k, (name, start) in enumerate(schedule.stages)
+            if k not in schedule.on_plateau and begun(start)]
 
 
 def load_run(path: str | Path) -> Run:

@@ -134,8 +134,10 @@ class EvalConfig:
     wait: bool = False
     """Training waits for a running evaluation before it starts the next one, so none is skipped.
     Off (the default), an evaluation due while another runs replaces any still waiting and
-    training never stops for one; on, every due evaluation runs, at the cost of training time
-    whenever evaluating is slower than the interval (small test runs, slow machines)."""
+    training never stops for one; on, every evaluation due by ``every`` runs, at the cost of
+    training time whenever evaluating is slower than the interval (small test runs, slow
+    machines). On the clock (``every_seconds``), due times that pass while training waits are
+    not made up."""
 
     def validate(self) -> None:
         if self.every < 0:

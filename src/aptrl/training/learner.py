@@ -83,6 +83,7 @@ class Learner:
             return
         self.reward_schedule = RewardSchedule.parse(cfg.reward, cfg.interactions)
         self.plateau = PlateauTracker(cfg.reward_patience, cfg.reward_min_delta)
+        self.stage_updates = 0  # updates when the stage in force began
         self.reward_constants = GSConstants(**cfg.reward_constants)
         missing = [k for k in self.reward_schedule.required_keys() if k not in self.info.physics_keys]
         if missing:
@@ -101,14 +102,23 @@ class Learner:
         phys = {k: records["physics"][:, i] for i, k in enumerate(keys)}
         records["reward"] = self._reward_fns[self.stage_name()](phys)
 
-    def observe_eval(self, stage: str, test_return: float) -> bool:
+    def observe_eval(self, stage: str, test_return: float, updates: int, failed: bool = False) -> bool:
         """An evaluation's test return (under the reward ``stage`` its weights were trained
-        on). If the next stage begins on a plateau and this stage's return has stopped
-        improving, the next stage begins now; True then."""
+        on, after ``updates`` updates). If the next stage begins on a plateau and this
+        stage's return has stopped improving, the next stage begins now; True then.
+
+        Counted only are evaluations of weights updated under this stage (``updates`` above
+        the count at its start: before any update, a deterministic env gives the same return
+        every time, which is no plateau) whose test episodes all ran through. No stage
+        begins once the interaction budget is used up (an evaluation of the final policy)."""
         schedule = self.reward_schedule
         nxt = self.stage + 1
         if schedule is None or nxt not in schedule.on_plateau or stage != self.stage_name():
             return False
+        if failed or updates <= self.stage_updates or self.budget_left() == 0:
+            return False
+        if self.interactions <= schedule.stages[self.stage][1]:
+            return False  # a stage needs interactions of its own (and the schedule's starts must increase)
         if not self.plateau.observe(test_return):
             return False
         self.log(f"the {stage} test return has not improved on {self.plateau.best:.6g} by "
@@ -124,6 +134,7 @@ class Learner:
         if stage == self.stage:
             return
         self.stage = stage
+        self.stage_updates = self.agent.updates
         self.plateau.reset()
         self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.log(
@@ -261,6 +272,8 @@ class Learner:
             # a stage that began on a plateau has its start in the schedule, not in the config
             "reward_schedule": self.reward_schedule.spec() if self.reward_schedule else "",
             "plateau": self.plateau.state() if self.reward_schedule else {},
+            "reward_config": self.cfg.reward,
+            "stage_updates": self.stage_updates if self.reward_schedule else 0,
             "updates_since_publish": self._updates_since_publish,
             "buffer_rng": repr(self.buffer.rng.bit_generator.state),
             "torch_rng": torch.get_rng_state(),
@@ -282,8 +295,14 @@ class Learner:
         self.stage = int(state["stage"])
         self.trained_stage = state["trained_stage"] or None
         if self.reward_schedule is not None and state.get("reward_schedule"):
-            self.reward_schedule = RewardSchedule.parse(state["reward_schedule"], self.cfg.interactions)
             self.plateau.load(state["plateau"])
+            self.stage_updates = int(state.get("stage_updates", 0))
+            if state.get("reward_config", self.cfg.reward) == self.cfg.reward:
+                # the schedule as it ran (a stage begun on a plateau has its start only here)
+                self.reward_schedule = RewardSchedule.parse(state["reward_schedule"], self.cfg.interactions)
+            else:  # resumed with another reward: its schedule decides the stage in force
+                self.stage = self.reward_schedule.stage(self.interactions)
+                self.plateau.reset()
         self._updates_since_publish = int(state["updates_since_publish"])
         if self.reward_schedule is not None and self.buffer.size:
             self.buffer.relabel(self._reward_fns[self.stage_name()])

@@ -228,7 +228,8 @@ class Runner:
         on a plateau of the test return)."""
         self.telemetry.write_evals(done)
         for req, summary in done:
-            if self.learner.observe_eval(req.stage, float(summary["test_return"])):
+            if self.learner.observe_eval(req.stage, float(summary["test_return"]), req.updates,
+                                         bool(summary.get("test_failed", 0))):
                 self.write_reward_schedule()
 
     def write_reward_schedule(self) -> None:
@@ -242,7 +243,8 @@ class Runner:
     def submit_eval(self) -> None:
         learner = self.learner
         if self.cfg.eval.wait:  # every due evaluation runs: finish the one running first
-            self.record_evals(self.evaluator.drain())
+            # (an hour: a first fin-ray evaluation compiles kernels and makes its periodic starts)
+            self.record_evals(self.evaluator.drain(timeout=3600.0))
         self.evaluator.submit(
             EvalRequest(
                 index=self.state.eval_index,

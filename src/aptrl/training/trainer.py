@@ -39,7 +39,7 @@ class Trainer:
         self.cfg = cfg
         self.n_workers = 1 if cfg.strategy == "st" else cfg.workers
         self.env_spec = EnvSpec(cfg.env, dict(cfg.env_kwargs), cfg.step_cost, cfg.step_cost_sigma)
-        self.env_info = info = probe_env(self.env_spec)
+        self.env_info = info = probe_env(self.env_spec, cfg.eval.reset_options)
         self.learner = Learner(cfg, info)
         self.learner.agent.set_threads(learner_threads(cfg.learner_threads, self.n_workers))
         stamp = time.strftime("%Y%m%d-%H%M%S")

@@ -22,6 +22,7 @@ import os
 import signal
 import time
 import traceback
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,12 +69,20 @@ class EnvInfo:
     """The env's action box is already [-1, 1]: actions pass through unscaled."""
 
 
-def probe_env(spec: EnvSpec) -> EnvInfo:
-    """Build the env once to read its spaces; reject what off-policy continuous RL cannot train."""
+def probe_env(spec: EnvSpec, reset_options: Sequence[dict[str, Any]] = ()) -> EnvInfo:
+    """Build the env once to read its spaces; reject what off-policy continuous RL cannot train,
+    and reset options (the evaluation's test starts) that its reset refuses, before any
+    worker or evaluator starts."""
     import gymnasium as gym
 
     env = spec.make(with_cost=False)
     try:
+        for i, opts in enumerate(reset_options):
+            try:
+                env.reset(seed=0, options=dict(opts))
+            except Exception as exc:
+                raise ValueError(f"{spec.env_id}: eval.reset_options[{i}] = {opts!r} is refused by its reset: "
+                                 f"{exc}") from exc
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"{spec.env_id}: action space must be continuous (Box), got {env.action_space}")
         if not isinstance(env.observation_space, gym.spaces.Box):
