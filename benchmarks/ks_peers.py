@@ -26,9 +26,15 @@ aptrl evaluates in its own process while training goes on; SB3 evaluates inside 
 training loop, so its clock is stopped while it evaluates (SB3 is not charged for the
 evaluations). An evaluation's time is the training wall time of the weights it tests.
 
-Time to target: the first evaluation at or above -350, -300 and -250; "not reached" within
-the budget counts as missing (the mean over seeds is then over the seeds that reached it,
-and the count says how many did).
+Time to target: the first evaluation at or above -350, -300 and -250. The mean over seeds
+is given only where every seed reached the target within the budget (else null, with the
+count of seeds that did and the mean of those), and a ratio only where both sides have a
+mean.
+
+Threads: SB3 runs env and learner in one process, taking turns, so its torch gets every
+core (``--sb3-threads``, default all); aptrl's ST learner keeps one core for its env worker
+and evaluator (``learner_threads``: 1 on 2 cores). That is how each is meant to be used; the
+thread counts are recorded.
 
 Writes ``results/ks_peers.csv`` (every evaluation), ``results/ks_peers.json`` (times to
 target per run and their means, the ratios the issue names) and ``results/ks_peers.png``.
@@ -86,7 +92,7 @@ def run_aptrl(variant: str, seed: int, minutes: float, eval_seconds: float, out:
     subprocess.run(cmd, check=True)
 
 
-def run_sb3(seed: int, minutes: float, eval_seconds: float, out: Path) -> None:
+def run_sb3(seed: int, minutes: float, eval_seconds: float, out: Path, threads: int = 0) -> None:
     """SB3's SAC on KS-v0 in this process; ``out/eval.csv`` like aptrl's."""
     import gymnasium as gym
     import torch
@@ -95,7 +101,7 @@ def run_sb3(seed: int, minutes: float, eval_seconds: float, out: Path) -> None:
 
     import aptrl  # noqa: F401  (registers the envs)
 
-    torch.set_num_threads(os.cpu_count() or 1)  # one process: learner and env take turns on every core
+    torch.set_num_threads(threads or os.cpu_count() or 1)  # one process: learner and env take turns
     out.mkdir(parents=True, exist_ok=True)
     env = gym.make("aptrl/KS-v0")
     test_env = gym.make("aptrl/KS-v0")
@@ -150,14 +156,21 @@ def run_sb3(seed: int, minutes: float, eval_seconds: float, out: Path) -> None:
         w = csv.DictWriter(f, fieldnames=list(clock.rows[0]))
         w.writeheader()
         w.writerows(clock.rows)
-    (out / "status.json").write_text(json.dumps({"state": "finished", "wall_time": clock.train_time()}))
+    (out / "status.json").write_text(json.dumps({"state": "finished", "wall_time": clock.train_time(),
+                                                 "torch_threads": torch.get_num_threads()}))
 
 
 # ----------------------------------------------------------------------------- analysis
 def read_evals(folder: Path) -> list[dict[str, float]]:
-    with (folder / "eval.csv").open(newline="") as f:
-        return [{k: float(v) for k, v in r.items() if k in ("wall_time", "interactions", "updates", "test_return")}
+    path = folder / "eval.csv"
+    if not path.exists():
+        raise SystemExit(f"{folder}: no eval.csv (the run ended before its first evaluation?)")
+    with path.open(newline="") as f:
+        rows = [{k: float(v) for k, v in r.items() if k in ("wall_time", "interactions", "updates", "test_return")}
                 for r in csv.DictReader(f)]
+    if not rows:
+        raise SystemExit(f"{folder}: eval.csv has no evaluation; run longer than --eval-seconds")
+    return rows
 
 
 def time_to(rows: list[dict[str, float]], target: float) -> float:
@@ -180,7 +193,9 @@ def summarise(evals: dict[tuple[str, int], list[dict[str, float]]]) -> dict[str,
         for t in TARGETS:
             times = [r["time_to"][str(t)] for r in runs]
             reached = [x for x in times if math.isfinite(x)]
-            entry[f"time_to_{t:g}"] = float(np.mean(reached)) if reached else math.nan
+            # a mean only where every seed got there: a mean of the lucky seeds flatters
+            entry[f"time_to_{t:g}"] = float(np.mean(times)) if len(reached) == len(times) else math.nan
+            entry[f"time_to_{t:g}_of_those_that_reached"] = float(np.mean(reached)) if reached else math.nan
             entry[f"reached_{t:g}"] = f"{len(reached)}/{len(times)}"
         finals = [r["final_return"] for r in runs]
         entry["final_return_mean"] = float(np.mean(finals))
@@ -200,6 +215,17 @@ def summarise(evals: dict[tuple[str, int], list[dict[str, float]]]) -> dict[str,
         ratios["apt2-fp32 / st-fp32 updates in the same wall time"] = (
             means["apt2-fp32"]["updates_mean"] / means["st-fp32"]["updates_mean"])
     return {"per_run": per_run, "variants": means, "ratios": ratios}
+
+
+def no_nan(value: Any) -> Any:
+    """``value`` with every nan as None (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: no_nan(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [no_nan(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def plot(evals: dict[tuple[str, int], list[dict[str, float]]], out: Path, title: str) -> None:
@@ -234,6 +260,7 @@ def main() -> None:
     p.add_argument("--eval-seconds", type=float, default=30.0)
     p.add_argument("--step-cost", type=float, default=0.0, help="simulated mean env step latency in s (aptrl only)")
     p.add_argument("--sigma", type=float, default=0.0, help="log-space sd of the simulated latency")
+    p.add_argument("--sb3-threads", type=int, default=0, help="torch threads of the SB3 process (0: all cores)")
     p.add_argument("--runs", default="runs/ks_peers")
     p.add_argument("--reuse", action="store_true", help="read finished runs instead of training them again")
     p.add_argument("--name", default="ks_peers", help="results file stem")
@@ -242,7 +269,7 @@ def main() -> None:
     runs = Path(args.runs)
     if args.one:  # a child process: one SB3 run
         variant, seed = args.one
-        run_sb3(int(seed), args.minutes, args.eval_seconds, runs / f"{variant}-seed{seed}")
+        run_sb3(int(seed), args.minutes, args.eval_seconds, runs / f"{variant}-seed{seed}", args.sb3_threads)
         return
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = [why for why in map(check_variant, variants) if why]
@@ -266,7 +293,8 @@ def main() -> None:
                 print(f"{v} seed {seed}: {args.minutes:g} min (load {os.getloadavg()[0]:.2f})", flush=True)
                 if v == "sb3":
                     subprocess.run([sys.executable, __file__, "--one", v, str(seed), "--minutes", str(args.minutes),
-                                    "--eval-seconds", str(args.eval_seconds), "--runs", str(runs)], check=True)
+                                    "--eval-seconds", str(args.eval_seconds), "--runs", str(runs),
+                                    "--sb3-threads", str(args.sb3_threads)], check=True)
                 else:
                     run_aptrl(v, seed, args.minutes, args.eval_seconds, folder, args.step_cost, args.sigma)
             evals[v, seed] = read_evals(folder)
@@ -279,10 +307,10 @@ def main() -> None:
         for (v, s), rows in evals.items():
             for r in rows:
                 w.writerow([v, s, r["wall_time"], int(r["interactions"]), int(r["updates"]), r["test_return"]])
-    (RESULTS / f"{args.name}.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (RESULTS / f"{args.name}.json").write_text(json.dumps(no_nan(summary), indent=2) + "\n")
     cost = f", step cost {args.step_cost:g} s (sigma {args.sigma:g})" if args.step_cost else ""
     plot(evals, RESULTS / f"{args.name}.png", f"KS-v0, {args.minutes:g} min per run{cost}; {before['cpu']}")
-    print(json.dumps({"variants": summary["variants"], "ratios": summary["ratios"]}, indent=2))
+    print(json.dumps(no_nan({"variants": summary["variants"], "ratios": summary["ratios"]}), indent=2))
 
 
 if __name__ == "__main__":
