@@ -208,3 +208,40 @@ def test_no_unsafe_loads_in_the_package():
         assert "pickle.load(" not in text and "allow_pickle=True" not in text, path  # no pickle read from a file
     finray = (src / "envs" / "finray.py").read_text()
     assert "import pickle" not in finray and "pickle.loads" not in finray  # the flow cache is .npz
+
+
+def test_an_evaluation_in_flight_at_the_kill_runs_again_on_resume(tmp_path):
+    """Slow evaluations (200 Target-v0 test episodes each) overlap checkpoints; killed when
+    the newest checkpoint holds one in flight, the resumed run evaluates it again, so no
+    evaluation due is missing from eval.csv and none is there twice."""
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "aptrl.cli", "train", "target", "--strategy", "st", "--interactions", "1500",
+           "--step-cost", "0.004", "--agent.hidden", "16,16", "--progress", "false",
+           "--schedule.learning-starts", "50", "--schedule.random-steps", "50", "--checkpoint-interval", "0.3",
+           "--eval.every", "100", "--eval.episodes", "200", "--out", str(run)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def in_flight() -> bool:
+        try:
+            loaded = _newest(run)
+        except Exception:  # a checkpoint being written
+            return False
+        return loaded is not None and bool(loaded[1].get("pending_evals")) and loaded[1]["interactions"] < 1200
+
+    _wait_for(in_flight, 120, p)
+    _, meta, _ = _newest(run)
+    pending = [r["interactions"] for r in meta["pending_evals"]]
+    _sigkill_and_check_no_orphans(p, run)
+    resumed = subprocess.run([sys.executable, "-m", "aptrl.cli", "resume", str(run)], capture_output=True,
+                             text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    with (run / "eval.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    done = [int(r["interactions"]) for r in rows]
+    assert [int(r["eval_index"]) for r in rows] == list(range(len(rows)))  # in order, none twice
+    for n in pending:  # the evaluations in flight at the kill are there, once
+        assert done.count(n) == 1, (pending, done)
+    due = sorted({int(r["interactions"]) for r in rows})
+    assert len(due) == len(done)
+    episodes = sorted(p.name for p in (run / "episodes").glob("eval_*.npz"))
+    assert episodes == [f"eval_{i:05d}.npz" for i in range(len(rows))]

@@ -252,6 +252,11 @@ class Evaluator:
         self.running = req
         self.busy = True
 
+    def pending(self) -> list[EvalRequest]:
+        """The evaluations submitted but not yet returned (the running one, then the waiting
+        one): a checkpoint keeps them, so a run killed while they ran evaluates them on resume."""
+        return [r for r in (self.running, self.waiting) if r is not None]
+
     def poll(self, timeout: float = 0.0) -> list[tuple[EvalRequest, dict[str, float]]]:
         """Finished evaluations; waits up to ``timeout`` seconds for each (0: don't wait).
         A dead evaluator process is restarted here."""

@@ -14,6 +14,7 @@ the strategies differ only in :meth:`Runner.loop`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -21,6 +22,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
 
 from aptrl.envs.rewards import NEVER
 from aptrl.envs.spec import EnvSpec
@@ -162,12 +166,17 @@ class Runner:
         self.backend.publish(flat, version)
 
     # ------------------------------------------------------------------ resume
-    def restore(self, saved: dict[str, Any], next_eval_index: int) -> None:
+    def restore(self, saved: dict[str, Any], next_eval_index: int,
+                pending: list[dict[str, Any]] | None = None, weights: list[Any] | None = None) -> None:
         """Continue the runner's counters of a checkpoint (its ``meta["runner"]``); the
-        evaluation index goes on from the last evaluation row kept."""
+        evaluation index goes on from the last evaluation row kept. ``pending``: the
+        evaluations that were in flight at the checkpoint (with their ``weights``), run again
+        first, under the next indices."""
         self.state = RunState(**saved)
         self.state.generation += 1
         self.state.eval_index = next_eval_index
+        self._resubmit = [EvalRequest(**{**fields, "weights": np.asarray(w, dtype=np.float32)})
+                          for fields, w in zip(pending or [], weights or [])]
         every = self.cfg.eval.every
         if self._clock_evals:
             seconds = self.cfg.eval.every_seconds
@@ -275,9 +284,15 @@ class Runner:
             "runner": dict(vars(self.state)),
             "telemetry": self.telemetry.counts(),
         }
+        state = learner.state_dict()
+        # evaluations in flight: their weights are not the learner's any more, so they are kept
+        pending = self.evaluator.pending() if hasattr(self, "evaluator") else []
+        meta["pending_evals"] = [
+            {f.name: getattr(r, f.name) for f in dataclasses.fields(r) if f.name != "weights"} for r in pending]
+        state["pending_eval_weights"] = [torch.from_numpy(np.array(r.weights, dtype=np.float32)) for r in pending]
         new = learner.take_unflushed()
         try:
-            return self.checkpointer.save(learner.state_dict(), meta, new)
+            return self.checkpointer.save(state, meta, new)
         except BaseException:
             learner.unflushed.insert(0, new)  # not written: the next checkpoint writes them
             raise
@@ -300,6 +315,10 @@ class Runner:
         telemetry.open_progress(learner.interactions)
         self.backend = self.make_backend()
         self.evaluator = self.make_evaluator()
+        for req in getattr(self, "_resubmit", []):  # in flight when the run was stopped
+            self.evaluator.submit(dataclasses.replace(req, index=self.state.eval_index))
+            self.state.eval_index += 1
+        self._resubmit = []
         interrupted = False
         old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
         telemetry.start_clock(self.state.wall_time, learner.interactions, learner.updates)

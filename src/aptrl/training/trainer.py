@@ -91,7 +91,8 @@ class Trainer:
         self.learner.load_state_dict(state, records)
         counts = meta["telemetry"]
         next_eval = self.telemetry.cut_to(counts["metrics_rows"], counts["eval_rows"])
-        self.runner.restore(meta["runner"], next_eval)
+        self.runner.restore(meta["runner"], next_eval, meta.get("pending_evals", []),
+                            state.get("pending_eval_weights", []))
         self.telemetry.start_clock(float(meta["wall_time"]), self.learner.interactions, self.learner.updates)
         self.telemetry.log(
             f"resuming from {self.checkpointer.states()[0].name if not self.checkpointer.errors else 'an older state'}"
