@@ -184,6 +184,48 @@ def episode(case: tuple[float, float]) -> dict:
             "sub_steps": substeps, "total_thrust": thrust, "total_power": power}
 
 
+def policy_episode(run_dir: Path) -> dict | None:
+    """The last evaluation's test episode from rest of a FinRay-v0 run folder, its actions
+    replayed: the cost of an episode that training actually runs (a learned policy's offsets
+    switch, whip the tip and need sub-steps, unlike the sinusoids). None without the folder."""
+    from aptrl.analysis.finray import episode_files
+    from aptrl.analysis.runs import load_episodes, load_run
+    from aptrl.envs.finray import FinRayEnv
+
+    if not (run_dir / "config.json").exists():
+        return None
+    run = load_run(run_dir)
+    files = episode_files(run)
+    if not files:
+        return None
+    index = max(files)
+    episodes = load_episodes(files[index])
+    ep = next((e for e in episodes if not e.get("options")), episodes[0])
+    env = FinRayEnv(**run.config.get("env_kwargs", {}))
+    env.reset(options=ep.get("options") or None)
+    substeps = 0
+    inner = env.sim.step
+
+    def counting(epsilon: float):
+        nonlocal substeps
+        r = inner(epsilon)
+        substeps += r.substeps
+        return r
+
+    env.sim.step = counting
+    start, start_wall = time.process_time(), time.perf_counter()
+    thrust = 0.0
+    for a in ep["actions"]:
+        _, _, _, _, info = env.step(a)
+        thrust += info.get("thrust", 0.0)
+    where = run_dir.relative_to(REPO) if run_dir.is_relative_to(REPO) else run_dir
+    return {"case": "learned_policy", "run": str(where),
+            "evaluation": index, "cpu_s": time.process_time() - start, "wall_s": time.perf_counter() - start_wall,
+            "numerical_steps": len(ep["actions"]) * env.n, "sub_steps": substeps, "total_thrust": thrust,
+            "stored_total_thrust": float(ep["physics"]["thrust"].sum()),
+            "mean_abs_action": float(np.abs(ep["actions"]).mean())}
+
+
 _REFERENCE_LOOP = """
 import os, sys, time, json
 for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
@@ -299,6 +341,8 @@ def main() -> None:
     parser.add_argument("--reference", default="80ebbe2", help="commit to time in the same run ('' skips)")
     parser.add_argument("--no-accuracy", action="store_true")
     parser.add_argument("--grids", action="store_true", help="cost and thrust at 32/48/64 cells per L")
+    parser.add_argument("--policy-run", default=str(REPO / "docs" / "results" / "p13-thrust-s0"),
+                        help="a FinRay-v0 run folder whose last test episode from rest is replayed and timed")
     args = parser.parse_args()
     # compile (and cache) the numba kernels in a child first, so no compilation is timed
     warm = ("from aptrl.solvers.fsi.simulation import FinRaySimulation; s = FinRaySimulation(); "
@@ -321,6 +365,9 @@ def main() -> None:
             result["speedup_per_step_min"] = ref["step_cpu_ms_min"] / result["step"]["step_cpu_ms_min"]
         print(json.dumps(result["reference_step"]), flush=True)
     result["episodes"] = [episode(CASES[name]) | {"case": name} for name in ("unactuated", "best_thrust")]
+    learned = policy_episode(Path(args.policy_run))
+    if learned is not None:
+        result["episodes"].append(learned)
     for e in result["episodes"]:
         e["target_s"], e["moonshot_s"] = TARGET_S, MOONSHOT_S
         e["meets_target"], e["meets_moonshot"] = e["cpu_s"] <= TARGET_S, e["cpu_s"] <= MOONSHOT_S
