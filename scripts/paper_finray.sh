@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# The paper's fin-ray results at its budget (issue 13): APT-2, SAC, 6e4 interactions per run,
+# evaluated every 6,000 interactions on three fixed test starts (from rest, and the flows after
+# 1 and 2 unactuated cycles). Runs one after another; run it again to go on: a finished run is
+# skipped, an interrupted one resumed from its checkpoint (aptrl resume).
+#
+#   RUNS=/path/outside/the/work/tree bash scripts/paper_finray.sh [NAME ...]
+#
+# NAME is TASK-sSEED, TASK one of thrust, gslf (the paper's two tasks), effinc
+# (efficiency_increment), plateau (gs:0,lf:plateau), gslong (gs:0,lf:45000), lfonly (r_LF
+# throughout). Default: the six runs of the two tasks, then the four alternatives.
+# To stop cleanly: touch "$RUNS/STOP", then kill -INT the running `aptrl train`/`aptrl resume`
+# (it writes a checkpoint and marks the run interrupted); the script then stops too.
+set -uo pipefail
+here=$(cd "$(dirname "$0")/.." && pwd)
+RUNS=${RUNS:-$here/runs/paper}
+mkdir -p "$RUNS"
+START='[{}, {"start": "periodic", "periodic_cycles": 1}, {"start": "periodic", "periodic_cycles": 2}]'
+CAL=$here/docs/results/baseline-finray/calibration.json
+common=(finray --strategy apt --workers 2 --interactions 60000 --progress false
+        --agent.hidden 512,512 --agent.batch-size 256
+        --schedule.learning-starts 800 --schedule.random-steps 800 --schedule.max-utd 2
+        --eval.every 6000 --eval.episodes 3 --eval.reset-options "$START" --checkpoint-interval 120)
+runs=("$@")
+[ ${#runs[@]} -eq 0 ] && runs=(thrust-s0 gslf-s0 thrust-s1 gslf-s1 thrust-s2 gslf-s2
+                               effinc-s0 plateau-s0 gslong-s0 lfonly-s0)
+for name in "${runs[@]}"; do
+  dir=$RUNS/p13-$name
+  task=${name%-s*}; seed=${name##*-s}
+  case $task in
+    thrust) reward=thrust ;;
+    gslf) reward=gslf ;;
+    effinc) reward=efficiency_increment ;;
+    plateau) reward=gs:0,lf:plateau ;;
+    gslong) reward=gs:0,lf:45000 ;;
+    lfonly) reward=lf ;;
+    *) echo "unknown task in $name (thrust, gslf, effinc, plateau, gslong, lfonly)"; exit 2 ;;
+  esac
+  if [ -f "$dir/status.json" ] && grep -q '"finished"' "$dir/status.json"; then
+    echo "$(date -u +%T) $name finished already"; continue
+  fi
+  if [ -f "$dir/config.json" ]; then
+    echo "$(date -u +%T) resume $name"
+    aptrl resume "$dir"
+  else
+    extra=()
+    [ "$task" != thrust ] && extra=(--reward-constants "$CAL")
+    echo "$(date -u +%T) train $name ($reward)"
+    aptrl train "${common[@]}" --reward "$reward" --seed "$seed" --out "$dir" "${extra[@]}"
+  fi
+  rc=$?
+  echo "$(date -u +%T) $name exit $rc"
+  [ -f "$RUNS/STOP" ] && { echo "STOP file: stopping"; break; }
+  [ $rc -eq 0 ] || break
+done
