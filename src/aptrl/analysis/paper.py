@@ -140,6 +140,12 @@ def outcome(run: Run, last: int = 3) -> Outcome:
     return out
 
 
+def _cpu(run: Run) -> str:
+    """The CPU a run recorded (``config.json``; runs before aptrl recorded it name the host)."""
+    cpu = run.meta.get("cpu")
+    return str(cpu) if cpu else f"host {run.meta.get('host', '?')}, CPU not recorded"
+
+
 def _spread(values: Sequence[float]) -> dict[str, float]:
     v = np.asarray([x for x in values if math.isfinite(x)], dtype=float)
     if v.size == 0:
@@ -176,7 +182,7 @@ def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str,
             "unactuated": float(still[key]),
             "interactions": [o.final_interactions for o in group],
             "wall_time": [o.wall_time for o in group],
-            "cpu": sorted({str(o.run.meta.get("cpu", "?")) for o in group}),
+            "cpu": sorted({_cpu(o.run) for o in group}),
             "paper": PAPER[task],
             "per_run": [
                 {"seed": o.seed, "run": str(o.run.path), "starts": o.starts, "evaluations": o.used,
@@ -288,7 +294,7 @@ def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) 
         ax.set_title(f"{'maximum thrust' if task == 'thrust' else 'maximum efficiency (GSLF)'}: "
                      f"{group[0].run.label}, {len(group)} seed(s)", fontsize=10)
         ax.legend(fontsize=7)
-    cpus = sorted({str(o.run.meta.get("cpu", "?")) for o in outcomes})
+    cpus = sorted({_cpu(o.run) for o in outcomes})
     fig.suptitle(f"fin ray at the paper's budget; dotted: periodic test starts. {'; '.join(cpus)}", fontsize=8)
     return save_figure(fig, out)
 
