@@ -154,6 +154,20 @@ def step_loop(config: FinRayConfig, steps: int, warm_up: int = 50) -> dict:
             "step_cpu_ms_min": 1e3 * min(blocks), "timed_step_cpu_ms": 1e3 * timed, "phases_ms": phases}
 
 
+def count_substeps(env) -> list[int]:
+    """Count the sub-steps of ``env``'s simulation from now on: a one-item list, updated."""
+    count = [0]
+    inner = env.sim.step
+
+    def counting(epsilon: float):
+        r = inner(epsilon)
+        count[0] += r.substeps
+        return r
+
+    env.sim.step = counting  # instance attribute: the env calls sim.step
+    return count
+
+
 def episode(case: tuple[float, float]) -> dict:
     """One FinRay-v0 episode (default options) with a prescribed sinusoid; CPU and wall time."""
     from aptrl.baselines.sinusoid import Case
@@ -162,16 +176,7 @@ def episode(case: tuple[float, float]) -> dict:
     c = Case(*case)
     env = FinRayEnv()
     env.reset(options={"epsilon": c.offset(env, 0)[0]})
-    substeps = 0
-    inner = env.sim.step
-
-    def counting(epsilon: float):
-        nonlocal substeps
-        r = inner(epsilon)
-        substeps += r.substeps
-        return r
-
-    env.sim.step = counting  # instance attribute: the env calls sim.step
+    substeps = count_substeps(env)
     start, start_wall = time.process_time(), time.perf_counter()
     thrust = power = 0.0
     for i in range(env.n_control):
@@ -181,7 +186,7 @@ def episode(case: tuple[float, float]) -> dict:
         thrust, power = thrust + info["thrust"], power + info["power"]
     return {"epsilon0": c.epsilon0, "phi_deg": c.phi_deg, "cpu_s": time.process_time() - start,
             "wall_s": time.perf_counter() - start_wall, "numerical_steps": env.n_control * env.n,
-            "sub_steps": substeps, "total_thrust": thrust, "total_power": power}
+            "sub_steps": substeps[0], "total_thrust": thrust, "total_power": power}
 
 
 def policy_episode(run_dir: Path) -> dict | None:
@@ -203,16 +208,7 @@ def policy_episode(run_dir: Path) -> dict | None:
     ep = next((e for e in episodes if not e.get("options")), episodes[0])
     env = FinRayEnv(**run.config.get("env_kwargs", {}))
     env.reset(options=ep.get("options") or None)
-    substeps = 0
-    inner = env.sim.step
-
-    def counting(epsilon: float):
-        nonlocal substeps
-        r = inner(epsilon)
-        substeps += r.substeps
-        return r
-
-    env.sim.step = counting
+    substeps = count_substeps(env)
     start, start_wall = time.process_time(), time.perf_counter()
     thrust = 0.0
     for a in ep["actions"]:
@@ -221,7 +217,7 @@ def policy_episode(run_dir: Path) -> dict | None:
     where = run_dir.relative_to(REPO) if run_dir.is_relative_to(REPO) else run_dir
     return {"case": "learned_policy", "run": str(where),
             "evaluation": index, "cpu_s": time.process_time() - start, "wall_s": time.perf_counter() - start_wall,
-            "numerical_steps": len(ep["actions"]) * env.n, "sub_steps": substeps, "total_thrust": thrust,
+            "numerical_steps": len(ep["actions"]) * env.n, "sub_steps": substeps[0], "total_thrust": thrust,
             "stored_total_thrust": float(ep["physics"]["thrust"].sum()),
             "mean_abs_action": float(np.abs(ep["actions"]).mean())}
 
