@@ -68,12 +68,15 @@ class Outcome:
         """Index of the test start from rest (the baseline's start), None if there is none."""
         return self.starts.index("rest") if "rest" in self.starts else None
 
+    def values(self, quantity: str) -> np.ndarray:
+        """``thrust`` or ``efficiency``, shape (evaluations, starts)."""
+        return self.thrust if quantity == "thrust" else self.efficiency
+
     def mean(self, quantity: str, start: int | None | str = "rest") -> float:
         """Mean over the last evaluations of ``quantity`` (thrust or efficiency) from test start
         ``start`` (an index; ``"rest"``: the start from rest, nan if the run has none), or over
         all starts (None)."""
-        values = self.thrust if quantity == "thrust" else self.efficiency
-        tail = values[-self.last:]
+        tail = self.values(quantity)[-self.last:]
         if start == "rest":
             start = self.rest
             if start is None:
@@ -84,7 +87,7 @@ class Outcome:
 
     def series(self, quantity: str) -> np.ndarray:
         """``quantity`` per evaluation from rest (nan where the run has no start from rest)."""
-        values = self.thrust if quantity == "thrust" else self.efficiency
+        values = self.values(quantity)
         return values[:, self.rest] if self.rest is not None else np.full(len(values), np.nan)
 
     @property
@@ -102,11 +105,17 @@ class Outcome:
 
 def _start_label(options: dict[str, Any], env_kwargs: dict[str, Any]) -> str:
     """``rest`` or ``periodic C`` (after C unactuated cycles): the reset options over the
-    env's own start (FinRay-v0: ``start``, ``periodic_cycles``, default 2)."""
-    merged = {**env_kwargs, **options}
-    if merged.get("start", "rest") == "rest":
+    env's own arguments over FinRay-v0's defaults (``start``, ``periodic_cycles``)."""
+    import inspect
+
+    from aptrl.envs.finray import FinRayEnv
+
+    defaults = {k: p.default for k, p in inspect.signature(FinRayEnv).parameters.items()
+                if k in ("start", "periodic_cycles")}
+    merged = {**defaults, **env_kwargs, **options}
+    if merged["start"] == "rest":
         return "rest"
-    return f"periodic {float(merged.get('periodic_cycles', 2.0)):g}"
+    return f"periodic {float(merged['periodic_cycles']):g}"
 
 
 def outcome(run: Run, last: int = 3) -> Outcome:
@@ -270,7 +279,7 @@ def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) 
         for o in group:
             line, = ax.plot(o.interactions, o.series(quantity) * scale, lw=0.9, alpha=0.6, marker="o", ms=3,
                             label=f"seed {o.seed}")
-            values = o.thrust if task == "thrust" else o.efficiency
+            values = o.values(quantity)
             for start in range(len(o.starts)):
                 if start != o.rest:
                     ax.plot(o.interactions, values[:, start] * scale, lw=0.5, alpha=0.3, ls=":",

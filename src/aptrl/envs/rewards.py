@@ -146,9 +146,8 @@ class RewardSchedule:
             except ValueError as exc:
                 raise ValueError(f"reward: bad stage start {start!r} in {spec!r}") from exc
         starts = [s for _, s in stages]
-        if starts[0] != 0 or starts != sorted(starts) or len(set(s for s in starts if s != NEVER)) != len(
-            [s for s in starts if s != NEVER]
-        ):
+        fixed = [s for s in starts if s != NEVER]
+        if starts[0] != 0 or starts != sorted(starts) or len(set(fixed)) != len(fixed):
             raise ValueError(f"reward: stage starts must begin at 0 and increase, got {spec!r}")
         if starts.count(NEVER) > 1 or (NEVER in starts and starts[-1] != NEVER):
             raise ValueError(f"reward: only the last stage may begin on a plateau with no latest start, got {spec!r}")
