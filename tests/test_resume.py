@@ -179,6 +179,17 @@ def test_segments_are_appended_and_pruned(tmp_path):
     assert records["wall_time"].tolist() == list(range(35, 60))
 
 
+def test_a_kept_state_and_its_segments_survive_pruning(tmp_path):
+    ck = Checkpointer(tmp_path / "checkpoints", capacity=25)
+    for i in range(6):
+        ck.save(_fake_state(i), {}, _records(10, 10 * i), keep=i == 1)
+    assert [p.name for p in ck.states()] == ["state-000006", "state-000005", "state-000002"]
+    segs = sorted(p.name for p in (tmp_path / "checkpoints" / "buffer").glob("seg-*.npy"))
+    assert segs == [f"seg-{i:06d}.npy" for i in range(6)]  # the kept state needs the first two
+    _, meta, records = Checkpointer(tmp_path / "checkpoints", capacity=25).load("state-000002")
+    assert meta["kept"] and records["wall_time"].tolist() == list(range(0, 20))
+
+
 def test_incompatible_checkpoint_is_refused_naming_the_field(tmp_path):
     saved = with_defaults({"env": "aptrl/Target-v0", "agent": {"hidden": [64, 64]}, "interactions": 10})
     check_compatible(saved, {**saved, "interactions": 20}, tmp_path)  # a new budget is fine

@@ -96,6 +96,27 @@ def cmd_resume(argv: list[str]) -> int:
     return _report(resume(args.run, args.interactions, args.time_limit))
 
 
+def cmd_fork(argv: list[str]) -> int:
+    from aptrl.training.fork import fork
+
+    p = argparse.ArgumentParser(
+        prog="aptrl fork",
+        description="Continue a run from one of its checkpoints in a new folder, with another reward schedule or "
+        "budget: the new run takes over the source's agent, optimisers, replay buffer, counters and logs up to the "
+        "checkpoint (so runs that share a history are compared paired, and the shared part is not run again). The "
+        "reward must give the same stages as the source's up to the checkpoint. The source is not changed; the "
+        "fork's config.json records it (forked_from).",
+    )
+    p.add_argument("run", help="the source run folder")
+    p.add_argument("--out", required=True, help="the fork's run folder (new)")
+    p.add_argument("--reward", help="the fork's reward schedule, as aptrl train --reward (default: the source's)")
+    p.add_argument("--interactions", type=int, help="the fork's total interaction budget (default: the source's)")
+    p.add_argument("--time-limit", type=float, help="the fork's total wall-clock limit (s), 0: none")
+    p.add_argument("--state", help="the checkpoint state to fork from, e.g. state-000012 (default: the newest good)")
+    args = p.parse_args(argv)
+    return _report(fork(args.run, args.out, args.reward, args.interactions, args.time_limit, args.state))
+
+
 def cmd_baseline(argv: list[str]) -> int:
     import json
 
@@ -287,6 +308,7 @@ def cmd_paper(argv: list[str]) -> int:
 COMMANDS = {
     "train": (cmd_train, "train an agent (ST, SPT or APT) on an environment"),
     "resume": (cmd_resume, "continue an interrupted run from its checkpoint"),
+    "fork": (cmd_fork, "continue a run from a checkpoint in a new folder, with another reward or budget"),
     "baseline": (cmd_baseline, "the sinusoidal-offset grid search on the fin ray"),
     "calibrate": (cmd_calibrate, "r_GS constants from a baseline"),
     "report": (cmd_report, "figures and an HTML page from run folders"),

@@ -89,9 +89,10 @@ class Checkpointer:
         return (self.dir / "checkpoint.pt").exists()
 
     # ------------------------------------------------------------------ writing
-    def save(self, state: dict[str, Any], meta: dict[str, Any], new_records: np.ndarray) -> Path:
+    def save(self, state: dict[str, Any], meta: dict[str, Any], new_records: np.ndarray, keep: bool = False) -> Path:
         """Append ``new_records`` as a segment, then write ``state`` (``torch.save``) and
-        ``meta`` (JSON) as the next state directory; keep the previous one."""
+        ``meta`` (JSON) as the next state directory; keep the previous one. A state saved
+        with ``keep`` is never pruned (``meta["kept"]``), nor are the segments it needs."""
         segments = list(self.segments)
         start = segments[-1]["start"] + segments[-1]["count"] if segments else 0
         if len(new_records):
@@ -120,6 +121,7 @@ class Checkpointer:
         full_meta = {
             "format": FORMAT,
             **meta,
+            "kept": bool(keep),
             "segments": segments,
             "files": {"state.pt": {"bytes": (tmp_dir / "state.pt").stat().st_size,
                                    "sha256": _sha256(tmp_dir / "state.pt")}},
@@ -138,15 +140,17 @@ class Checkpointer:
         return final
 
     def _prune(self) -> None:
-        """Keep the newest two states; delete segments neither of them needs."""
-        states = self.states()
-        for old in states[2:]:
-            shutil.rmtree(old, ignore_errors=True)
+        """Keep the newest two states and the kept ones; delete segments none of them needs."""
         keep_from = None
-        for path in states[:2]:
+        for k, path in enumerate(self.states()):
             try:
                 meta = json.loads((path / "meta.json").read_text())
             except (OSError, ValueError):
+                meta = None
+            if k >= 2 and not (meta and meta.get("kept")):
+                shutil.rmtree(path, ignore_errors=True)
+                continue
+            if meta is None:
                 continue
             total = sum(s["count"] for s in meta["segments"])
             first = max(0, total - self.capacity)
@@ -158,12 +162,13 @@ class Checkpointer:
                 (self.buffer_dir / seg["name"]).unlink(missing_ok=True)
 
     # ------------------------------------------------------------------ reading
-    def load(self) -> tuple[dict[str, Any], dict[str, Any], np.ndarray] | None:
+    def load(self, name: str | None = None) -> tuple[dict[str, Any], dict[str, Any], np.ndarray] | None:
         """The newest state that passes its checks: ``(state, meta, records)`` with the last
         ``capacity`` transitions it covers, oldest first; ``None`` when there is none at all.
 
         A state that fails (a missing, truncated or corrupt file) is skipped with its reason
-        in :attr:`errors`; :class:`CheckpointError` when every one fails.
+        in :attr:`errors`; :class:`CheckpointError` when every one fails. With ``name``
+        (``state-000012``) only that state is read, and one that fails is an error.
         """
         if self.legacy():
             raise CheckpointError(
@@ -172,6 +177,11 @@ class Checkpointer:
             )
         self.errors = []
         states = self.states()
+        if name is not None:
+            if self.dir / name not in states:
+                raise CheckpointError(f"{self.dir} has no state {name!r}; it has "
+                                      + (", ".join(p.name for p in states) or "none"))
+            states = [self.dir / name]
         if not states:
             return None
         for path in states:

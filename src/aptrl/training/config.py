@@ -213,6 +213,10 @@ class TrainConfig:
     """Seconds between two checkpoints (one is always written at the end and on interrupt). A checkpoint
     writes the transitions that came since the last one (an append-only buffer segment) and the learner's
     state; a run killed outright loses at most this interval's transitions."""
+    checkpoint_keep: tuple[int, ...] = ()
+    """Interaction counts at which a checkpoint is written and kept for good (at the first moment the count
+    reaches each): fork points for ``aptrl fork --state``, such as a count just before a reward stage begins.
+    Of the other checkpoints only the newest two are kept."""
     step_timeout: float = 0.0
     """Seconds an env step may run before its worker is killed and replaced (counted); 0: no limit."""
     max_restarts: int = 10
@@ -269,6 +273,9 @@ class TrainConfig:
             raise ConfigError(f"metrics_interval must be > 0, got {self.metrics_interval}")
         if not self.checkpoint_interval > 0:
             raise ConfigError(f"checkpoint_interval must be > 0, got {self.checkpoint_interval}")
+        keep = list(self.checkpoint_keep)
+        if any(k <= 0 for k in keep) or keep != sorted(set(keep)):
+            raise ConfigError(f"checkpoint_keep must be increasing interaction counts > 0, got {self.checkpoint_keep}")
         if not (self.step_timeout >= 0 and math.isfinite(self.step_timeout)):
             raise ConfigError(f"step_timeout must be a finite number >= 0 seconds (0: none), got {self.step_timeout}")
         if self.max_restarts < 0:

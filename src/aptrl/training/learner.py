@@ -62,6 +62,7 @@ class Learner:
         self.publish_every = cfg.schedule.publish_every if cfg.strategy == "apt" else 0
         self._init_rewards()
         self.trained_stage: str | None = None  # the reward of the latest gradient update
+        self.reward_changed = False  # loaded from a checkpoint of another reward (a fork)
         self._updates_since_publish = 0
         # telemetry of the current metrics window (read and reset by Telemetry)
         self.busy = 0.0
@@ -126,6 +127,27 @@ class Learner:
         self.reward_schedule = schedule.begin_now(nxt, self.interactions)
         self._advance_stage()
         return True
+
+    def replay_plateau(self, evals: list[dict[str, Any]]) -> None:
+        """After a load with another reward (:mod:`.fork`): the plateau tracker of the stage in
+        force as if this schedule had run from the start, from the run's evaluation rows
+        (``eval.csv``, oldest first). Raises ValueError when this schedule's next stage would
+        already have begun on a plateau before the checkpoint: that run is not this one."""
+        schedule = self.reward_schedule
+        if schedule is None or self.stage + 1 not in schedule.on_plateau:
+            return
+        name, start = schedule.stages[self.stage]
+        self.plateau.reset()
+        for row in evals:
+            if (row["stage"] != name or int(row["updates"]) <= self.stage_updates
+                    or int(row["interactions"]) <= start or float(row.get("test_failed") or 0) > 0):
+                continue
+            if self.plateau.observe(float(row["test_return"])):
+                raise ValueError(
+                    f"reward {self.cfg.reward!r}: its {name} stage would have reached its plateau at evaluation "
+                    f"{row['eval_index']} ({row['interactions']} interactions), before this checkpoint "
+                    f"({self.interactions} interactions), and the next stage begun there; fork from a state "
+                    "before that evaluation")
 
     def _advance_stage(self) -> None:
         """Switch reward stage when the interaction count passes its start; relabel the buffer."""
@@ -300,9 +322,10 @@ class Learner:
             if state.get("reward_config", self.cfg.reward) == self.cfg.reward:
                 # the schedule as it ran (a stage begun on a plateau has its start only here)
                 self.reward_schedule = RewardSchedule.parse(state["reward_schedule"], self.cfg.interactions)
-            else:  # resumed with another reward: its schedule decides the stage in force
+            else:  # resumed with another reward (a fork): its schedule decides the stage in force
                 self.stage = self.reward_schedule.stage(self.interactions)
-                self.plateau.reset()
+                self.plateau.reset()  # until replay_plateau shows it the run's evaluations
+                self.reward_changed = True
         self._updates_since_publish = int(state["updates_since_publish"])
         if self.reward_schedule is not None and self.buffer.size:
             self.buffer.relabel(self._reward_fns[self.stage_name()])

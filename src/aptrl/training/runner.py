@@ -106,6 +106,7 @@ class Runner:
         self._next_eval = every if every > 0 and not self._clock_evals else math.inf
         self._next_eval_time = cfg.eval.every_seconds if self._clock_evals else math.inf
         self._next_checkpoint = cfg.checkpoint_interval
+        self._keep = list(cfg.checkpoint_keep)  # counts still to keep a checkpoint at
         self.stopped_by = "interactions"
         self.backend: LocalBackend | RayBackend
         self.evaluator: Evaluator
@@ -184,6 +185,7 @@ class Runner:
         elif every > 0:
             self._next_eval = (self.learner.interactions // every + 1) * every
         self._next_checkpoint = self.state.wall_time + self.cfg.checkpoint_interval
+        self._keep = [k for k in self.cfg.checkpoint_keep if k > self.learner.interactions]
 
     # ------------------------------------------------------------------ housekeeping
     def housekeeping(self, force_metrics: bool = False) -> None:
@@ -215,12 +217,19 @@ class Runner:
         if force_metrics or self.telemetry.due():
             self.write_metrics()
         now = self.telemetry.now()
-        if now >= self._next_checkpoint:
+        keep = bool(self._keep) and self.learner.interactions >= self._keep[0]
+        if now >= self._next_checkpoint or keep:
             self._next_checkpoint = now + self.cfg.checkpoint_interval
             try:
-                self.checkpoint()
+                path = self.checkpoint(keep=keep)
             except OSError as exc:  # a full disk, say: training goes on, the next one retries
                 log(f"checkpoint failed ({exc}); retrying in {self.cfg.checkpoint_interval:g} s")
+            else:
+                if keep:
+                    while self._keep and self.learner.interactions >= self._keep[0]:
+                        self._keep.pop(0)
+                    log(f"kept checkpoint {path.name} at {self.learner.interactions} interactions "
+                        f"({self.learner.updates} updates): a fork point (aptrl fork --state {path.name})")
 
     def write_metrics(self) -> None:
         self.telemetry.write_metrics(
@@ -268,9 +277,10 @@ class Runner:
         self.state.eval_index += 1
         self.state.last_eval_interactions = learner.interactions
 
-    def checkpoint(self) -> Path:
+    def checkpoint(self, keep: bool = False) -> Path:
         """Learner state, runner counters, log row counts and the transitions new since the
-        last checkpoint (:class:`Checkpointer`); never a copy of the whole buffer."""
+        last checkpoint (:class:`Checkpointer`); never a copy of the whole buffer. ``keep``:
+        never pruned (``checkpoint_keep``)."""
         from aptrl import __version__
 
         learner = self.learner
@@ -292,7 +302,7 @@ class Runner:
         state["pending_eval_weights"] = [torch.from_numpy(np.array(r.weights, dtype=np.float32)) for r in pending]
         new = learner.take_unflushed()
         try:
-            return self.checkpointer.save(state, meta, new)
+            return self.checkpointer.save(state, meta, new, keep=keep)
         except BaseException:
             learner.unflushed.insert(0, new)  # not written: the next checkpoint writes them
             raise

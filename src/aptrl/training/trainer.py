@@ -91,6 +91,8 @@ class Trainer:
         self.learner.load_state_dict(state, records)
         counts = meta["telemetry"]
         next_eval = self.telemetry.cut_to(counts["metrics_rows"], counts["eval_rows"])
+        if self.learner.reward_changed:  # a fork: a plateau stage sees the evaluations before it
+            self.learner.replay_plateau(self.telemetry.eval_log.rows)
         self.runner.restore(meta["runner"], next_eval, meta.get("pending_evals", []),
                             state.get("pending_eval_weights", []))
         self.telemetry.start_clock(float(meta["wall_time"]), self.learner.interactions, self.learner.updates)
@@ -124,7 +126,8 @@ class Trainer:
 # Fields a resumed run may change; every other one must equal the checkpoint's.
 RESUMABLE_CHANGES = frozenset(
     {
-        "interactions", "time_limit", "out", "progress", "reward", "checkpoint_interval", "metrics_interval",
+        "interactions", "time_limit", "out", "progress", "reward", "checkpoint_interval", "checkpoint_keep",
+        "metrics_interval",
         "step_timeout", "max_restarts", "restart_window", "learner_threads", "backend", "ray_address",
         "workers", "ring_capacity", "step_cost", "step_cost_sigma",
     }

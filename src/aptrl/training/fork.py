@@ -1,0 +1,145 @@
+"""Forks: a new run that continues another from one of its checkpoints with another reward
+schedule or budget.
+
+A study of reward schedules (the GSLF alternatives of the fin-ray task: a later switch, a
+switch on a plateau) compares runs that agree up to some point and differ after it. Running
+each from the start repeats that common part; on an expensive simulation it is most of the
+cost. A fork copies the source run as of one checkpoint (agent, optimisers, replay buffer,
+counters, the logs up to it) into a new folder and continues it there under the new
+schedule, so the runs share their history exactly, and the comparison after the fork point
+is paired: the same agent, buffer and evaluations up to it.
+
+A fork is only what it says if its schedule gives the same reward stages as the source's
+over the whole history it takes over: every stage that began in the source by the
+checkpoint must begin at the same count in the fork, and no other. A stage of the fork that
+begins on a plateau must not have reached it on the source's evaluations before the
+checkpoint (:meth:`~aptrl.training.learner.Learner.replay_plateau`). Either is refused,
+naming the stage.
+
+The fork's ``config.json`` records where it came from (``forked_from``: the source folder,
+the state, its interaction and update counts, the source's reward and budget); its
+``events.log`` says so in its first new line. The source is not changed.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from aptrl.config import from_dict
+from aptrl.envs.rewards import NEVER, RewardSchedule
+from aptrl.provenance import provenance
+from aptrl.training.checkpointer import Checkpointer
+from aptrl.training.config import TrainConfig
+from aptrl.training.runner import TrainResult
+
+# What a fork leaves behind of its source: the checkpoints are copied state by state, and
+# the rest describes the source's processes and state, not the fork's.
+_NOT_COPIED = ("checkpoints", "workers.json", "status.json", "tensorboard")
+
+
+def _begun(schedule: RewardSchedule, interactions: int) -> list[tuple[str, int]]:
+    """The stages that have begun once ``interactions`` transitions are in (name, start)."""
+    return [(name, start) for name, start in schedule.stages if start != NEVER and start <= interactions]
+
+
+def check_schedules_agree(source_spec: str, fork_spec: str, interactions: int, fork_budget: int) -> None:
+    """Refuse a fork whose schedule ``fork_spec`` differs from the source's resolved schedule
+    ``source_spec`` (the starts it ran with) anywhere in the first ``interactions``."""
+    source = RewardSchedule.parse(source_spec, fork_budget)
+    fork = RewardSchedule.parse(fork_spec, fork_budget)
+    ran, planned = _begun(source, interactions), _begun(fork, interactions)
+    if ran != planned:
+        def text(stages: list[tuple[str, int]]) -> str:
+            return ", ".join(f"{name} from {start}" for name, start in stages)
+        raise ValueError(
+            f"reward {fork_spec!r} does not describe the history of the source run before its checkpoint at "
+            f"{interactions} interactions: the source ran {text(ran)}, this reward would have run {text(planned)}; "
+            "fork from a state before the stages differ")
+
+
+def fork(source: str | Path, out: str | Path, reward: str | None = None, interactions: int | None = None,
+         time_limit: float | None = None, state: str | None = None) -> TrainResult:
+    """Continue the run in ``source`` from its checkpoint ``state`` (default: the newest that
+    passes its checks) in the new folder ``out``, with ``reward`` (a schedule, as ``--reward``;
+    default: the source's) and the totals ``interactions`` and ``time_limit`` (default: the
+    source's; totals count the source's part). Returns the fork's result."""
+    src, dst = Path(source), Path(out)
+    if not (src / "config.json").exists():
+        raise FileNotFoundError(f"{src} is not a run folder (no config.json)")
+    if dst.exists() and any(dst.iterdir()):
+        raise FileExistsError(f"{dst} already exists and is not empty; choose another --out")
+    saved = json.loads((src / "config.json").read_text())
+    values: dict[str, Any] = dict(saved["config"])
+    values.pop("env_info", None)
+    old_reward, old_budget = str(values.get("reward", "")), int(values["interactions"])
+    if interactions is not None:
+        if reward is None and old_reward.strip() == "gslf":
+            values["reward"] = RewardSchedule.parse("gslf", old_budget).spec()  # keep its switch
+        values["interactions"] = int(interactions)
+    if reward is not None:
+        values["reward"] = reward
+    if time_limit is not None:
+        values["time_limit"] = float(time_limit)
+    values["out"] = str(dst)
+    cfg = from_dict(TrainConfig, values)  # a bad reward or budget is refused here, before any copy
+    cfg.validate()
+
+    checkpointer = Checkpointer(src / "checkpoints", cfg.buffer_size)
+    loaded = checkpointer.load(state)
+    if loaded is None:
+        raise FileNotFoundError(f"{src} has no checkpoint to fork from")
+    learner_state, meta, _ = loaded
+    name = f"state-{checkpointer.version:06d}"
+    n = int(meta["interactions"])
+    if n >= cfg.interactions:
+        raise ValueError(f"the checkpoint {name} of {src} is at {n} interactions, the fork's budget "
+                         f"{cfg.interactions}: nothing would be left to run")
+    if cfg.reward:
+        ran = str(learner_state.get("reward_schedule") or "")
+        if not ran:
+            raise ValueError(f"{src} trained without reward stages (reward {old_reward!r}); a fork cannot give "
+                             f"it the history of {cfg.reward!r}")
+        check_schedules_agree(ran, cfg.reward, n, cfg.interactions)
+    elif old_reward:
+        raise ValueError(f"{src} trained on reward {old_reward!r}; a fork keeps a reward stage schedule")
+
+    tmp = dst.with_name(dst.name + ".forking")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for item in src.iterdir():
+        if item.name in _NOT_COPIED or item.name.endswith(".tmp"):
+            continue
+        if item.is_dir():
+            shutil.copytree(item, tmp / item.name)
+        else:
+            shutil.copy2(item, tmp / item.name)
+    (tmp / "checkpoints" / "buffer").mkdir(parents=True)
+    shutil.copytree(src / "checkpoints" / name, tmp / "checkpoints" / name)
+    for segment in meta["segments"]:
+        shutil.copy2(src / "checkpoints" / "buffer" / segment["name"], tmp / "checkpoints" / "buffer" / segment["name"])
+    origin = {"run": str(src.resolve()), "state": name, "interactions": n, "updates": int(meta["updates"]),
+              "wall_time": float(meta["wall_time"]), "reward": old_reward, "interactions_budget": old_budget}
+    record = {"kind": saved.get("kind", "train"), "config": {**saved["config"], **values}, **provenance(),
+              "forked_from": origin}
+    (tmp / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+    with (tmp / "events.log").open("a") as log:
+        log.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S%z')} forked from {src} at {name} ({n} interactions, "
+                  f"{meta['updates']} updates): reward {old_reward!r} -> {cfg.reward!r}, budget {old_budget} -> "
+                  f"{cfg.interactions}\n")
+    if dst.exists():
+        dst.rmdir()  # empty (checked above)
+    tmp.rename(dst)
+    del learner_state, loaded  # the agent is loaded again by the fork's trainer
+
+    from aptrl.training.trainer import Trainer
+
+    try:
+        trainer = Trainer(cfg, resume=True)
+    except BaseException:
+        shutil.rmtree(dst, ignore_errors=True)  # refused on load (a plateau already reached): no half fork
+        raise
+    return trainer.run()

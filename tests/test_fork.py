@@ -1,0 +1,121 @@
+"""Forks (``aptrl fork``): a run continued from a checkpoint in a new folder under another
+reward schedule takes over the source's history exactly, leaves the source alone, and is
+refused where its schedule would not have produced that history."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from aptrl.config import from_dict
+from aptrl.training.checkpointer import CheckpointError
+from aptrl.training.config import TrainConfig
+from aptrl.training.fork import check_schedules_agree, fork
+from aptrl.training.trainer import train
+
+
+def _source(out: Path, reward: str, interactions: int = 300, **extra: Any) -> Path:
+    """ST on the toy propulsor, an evaluation every 100 interactions (waited for)."""
+    values: dict[str, Any] = {
+        "env": "aptrl/ToyPropulsor-v0", "strategy": "st", "interactions": interactions, "reward": reward,
+        "out": str(out), "progress": False, "agent": {"hidden": (16, 16), "batch_size": 16},
+        "schedule": {"learning_starts": 50, "random_steps": 50},
+        "eval": {"every": 100, "episodes": 1, "wait": True}, **extra,
+    }
+    train(from_dict(TrainConfig, values))
+    return out
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_fork_takes_over_the_history_and_runs_its_own_schedule(tmp_path):
+    src = _source(tmp_path / "src", "thrust:0,lf:1000")
+    before = {p.name: p.read_bytes() for p in src.iterdir() if p.is_file()}
+    source_evals = _rows(src / "eval.csv")
+    dst = tmp_path / "fork"
+    result = fork(src, dst, reward="thrust:0,lf:450", interactions=600)
+    assert result.interactions == 600
+    # the source is not changed
+    assert {p.name: p.read_bytes() for p in src.iterdir() if p.is_file()} == before
+    config = json.loads((dst / "config.json").read_text())
+    origin = config["forked_from"]
+    assert origin["run"] == str(src.resolve()) and origin["interactions"] == 300
+    assert origin["reward"] == "thrust:0,lf:1000" and config["config"]["reward"] == "thrust:0,lf:450"
+    assert config["config"]["interactions"] == 600 and config["config"]["out"] == str(dst)
+    log = (dst / "events.log").read_text()
+    assert f"forked from {src} at {origin['state']} (300 interactions" in log
+    switch = re.search(r"reward stage 1: lf from (\d+) interactions", log)
+    assert switch and 450 <= int(switch.group(1)) < 460
+    assert json.loads((dst / "reward_schedule.json").read_text())["spec"] == "thrust:0,lf:450"
+    # the evaluations up to the fork point are the source's, then the fork's own follow
+    evals = _rows(dst / "eval.csv")
+    assert len(source_evals) == 3 and evals[:3] == source_evals  # the checkpoint at 300 holds all three
+    assert [int(r["eval_index"]) for r in evals] == list(range(len(evals)))
+    later = [r for r in evals if int(r["interactions"]) > 450]
+    assert later and {r["stage"] for r in later} == {"lf"}
+    assert json.loads((dst / "status.json").read_text())["state"] == "finished"
+
+
+def test_a_fork_from_a_kept_checkpoint_before_a_stage_switch(tmp_path):
+    """``checkpoint_keep``: a state at 150 interactions outlives the run's pruning; a fork from it
+    switches at 200, where the source did not, and takes over only the history up to 150."""
+    src = _source(tmp_path / "src", "thrust:0,lf:1000", checkpoint_keep=(150,))
+    log = (src / "events.log").read_text()
+    kept = re.search(r"kept checkpoint (state-\d+) at (\d+) interactions", log)
+    assert kept and 150 <= int(kept.group(2)) < 200, log
+    assert kept.group(1) in [p.name for p in (src / "checkpoints").glob("state-*")]
+    dst = tmp_path / "fork"
+    fork(src, dst, reward="thrust:0,lf:200", interactions=400, state=kept.group(1))
+    evals = _rows(dst / "eval.csv")
+    assert [(r["interactions"], r["stage"]) for r in evals[:1]] == [(r["interactions"], r["stage"])
+                                                                    for r in _rows(src / "eval.csv")[:1]]
+    assert [int(r["interactions"]) // 100 for r in evals] == [1, 2, 3, 4]
+    # the one at 200 tests weights of the thrust stage (asked for as r_LF began), then r_LF's
+    assert [r["stage"] for r in evals[2:]] == ["lf", "lf"] and evals[0]["stage"] == "thrust"
+    assert json.loads((dst / "config.json").read_text())["forked_from"]["state"] == kept.group(1)
+
+
+def test_a_fork_whose_schedule_would_not_have_made_the_history_is_refused(tmp_path):
+    src = _source(tmp_path / "src", "thrust:0,lf:200")
+    dst = tmp_path / "fork"
+    with pytest.raises(ValueError, match=r"the source ran thrust from 0, lf from 200, this reward would have run "
+                                         r"thrust from 0; fork from a state before"):
+        fork(src, dst, reward="thrust:0,lf:500", interactions=700)
+    assert not dst.exists()
+    with pytest.raises(CheckpointError, match="has no state 'state-999999'; it has state-"):
+        fork(src, dst, state="state-999999", interactions=700)
+    with pytest.raises(ValueError, match="nothing would be left to run"):
+        fork(src, dst, reward="thrust:0,lf:200")
+    with pytest.raises(ValueError, match="unknown reward 'speed'"):
+        fork(src, dst, reward="speed", interactions=700)
+    assert not dst.exists()
+
+
+def test_a_plateau_fork_sees_the_evaluations_before_it(tmp_path):
+    """Patience 1 and a 1000x improvement required: any second evaluation of the first stage is
+    a plateau. The source's first stage had three, so a fork that would switch on its plateau
+    would have switched before the checkpoint: refused, with no folder left."""
+    src = _source(tmp_path / "src", "thrust:0,lf:5000", reward_patience=1, reward_min_delta=1000.0)
+    assert len([r for r in _rows(src / "eval.csv") if int(r["updates"]) > 0]) >= 2
+    dst = tmp_path / "fork"
+    with pytest.raises(ValueError, match=r"its thrust stage would have reached its plateau at evaluation \d+"):
+        fork(src, dst, reward="thrust:0,lf:plateau", interactions=600)
+    assert not dst.exists()
+
+
+def test_schedules_agree_up_to_the_fork_point():
+    check_schedules_agree("gs:0,lf:30000", "gs:0,lf:45000", 29_500, 60_000)
+    check_schedules_agree("gs:0,lf:30000", "gs:0,lf:plateau", 29_500, 60_000)
+    check_schedules_agree("gs:0,lf:30000", "gs:0,lf:30000,thrust:50000", 31_000, 60_000)
+    with pytest.raises(ValueError, match="the source ran gs from 0, lf from 30000"):
+        check_schedules_agree("gs:0,lf:30000", "gs:0,lf:45000", 30_000, 60_000)
+    with pytest.raises(ValueError, match="this reward would have run efficiency_increment from 0"):
+        check_schedules_agree("gs:0,lf:30000", "efficiency_increment", 100, 60_000)
