@@ -11,6 +11,11 @@
 # throughout). Default: the six runs of the two tasks, then the four alternatives.
 # To stop cleanly: touch "$RUNS/STOP", then kill -INT the running `aptrl train`/`aptrl resume`
 # (it writes a checkpoint and marks the run interrupted); the script then stops too.
+#
+# gslong and plateau differ from gslf only after its r_GS stage, so they are forks
+# (`aptrl fork`) of gslf-sSEED from its last checkpoint before the switch at 30,000 (kept with
+# --checkpoint-keep; or in $RUNS/forks/gslf-sSEED-pre30k, a copy of that state), when there
+# is one: the three share their r_GS stage exactly. Without one they train from the start.
 set -uo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 RUNS=${RUNS:-$here/runs/paper}
@@ -21,6 +26,23 @@ common=(finray --strategy apt --workers 2 --interactions 60000 --progress false
         --agent.hidden 512,512 --agent.batch-size 256
         --schedule.learning-starts 800 --schedule.random-steps 800 --schedule.max-utd 2
         --eval.every 6000 --eval.episodes 3 --eval.reset-options "$START" --checkpoint-interval 120)
+SWITCH=30000  # gslf's switch at half of the 60,000
+# the newest state of run folder $1 below $SWITCH interactions (empty if none)
+state_before_switch() {
+  python3 - "$1" "$SWITCH" <<'PY'
+import json, sys
+from pathlib import Path
+best = None
+for d in sorted(Path(sys.argv[1], "checkpoints").glob("state-[0-9]*")):
+    try:
+        n = json.loads((d / "meta.json").read_text())["interactions"]
+    except (OSError, ValueError, KeyError):
+        continue
+    if n < int(sys.argv[2]):
+        best = d.name
+print(best or "")
+PY
+}
 runs=("$@")
 [ ${#runs[@]} -eq 0 ] && runs=(thrust-s0 gslf-s0 thrust-s1 gslf-s1 thrust-s2 gslf-s2
                                effinc-s0 plateau-s0 gslong-s0 lfonly-s0)
@@ -39,12 +61,26 @@ for name in "${runs[@]}"; do
   if [ -f "$dir/status.json" ] && grep -q '"finished"' "$dir/status.json"; then
     echo "$(date -u +%T) $name finished already"; continue
   fi
+  src=""; state=""
+  if [ "$task" = gslong ] || [ "$task" = plateau ]; then
+    for d in "$RUNS/p13-gslf-s$seed" "$RUNS/forks/gslf-s$seed-pre30k"; do
+      [ -d "$d/checkpoints" ] || continue
+      state=$(state_before_switch "$d")
+      [ -n "$state" ] && { src=$d; break; }
+    done
+  fi
+  extra=()
+  [ "$task" != thrust ] && extra=(--reward-constants "$CAL")
+  [ "$task" = gslf ] && extra+=(--checkpoint-keep $((SWITCH - 500)))
   if [ -f "$dir/config.json" ]; then
     echo "$(date -u +%T) resume $name"
     aptrl resume "$dir"
-  else
-    extra=()
-    [ "$task" != thrust ] && extra=(--reward-constants "$CAL")
+  elif [ -n "$src" ] && echo "$(date -u +%T) fork $name ($reward) from $src $state" &&
+       aptrl fork "$src" --out "$dir" --reward "$reward" --state "$state"; then
+    true
+  elif [ -f "$dir/config.json" ]; then
+    false  # the fork itself ran and failed: stop below
+  else  # no fork source, or the fork refused (a plateau reached before the fork point)
     echo "$(date -u +%T) train $name ($reward)"
     aptrl train "${common[@]}" --reward "$reward" --seed "$seed" --out "$dir" "${extra[@]}"
   fi
