@@ -37,8 +37,20 @@ and evaluator (``learner_threads``: 1 on 2 cores). That is how each is meant to 
 thread counts are recorded.
 
 Writes ``results/ks_peers.csv`` (every evaluation), ``results/ks_peers.json`` (times to
-target per run and their means, the ratios the issue names) and ``results/ks_peers.png``.
-Run folders (aptrl's, SB3's evaluation log) go to ``--runs``.
+target per run and their means, the ratios the issue names, overall and per seed, and the CPU
+each run was made on) and ``results/ks_peers.png``. Run folders (aptrl's, SB3's evaluation
+log) go to ``--runs``.
+
+Split over sessions (a working session is shorter than the 3 h of the default set): one seed
+per session, every variant of it on the same machine, into a folder that is committed, then
+everything read back:
+
+    python ks_peers.py --seeds 0 --runs results/ks_peers_runs --reuse     # session 1; then 1, 2
+    python ks_peers.py --runs results/ks_peers_runs --reuse               # trains nothing left
+
+The run folders' checkpoints are not committed (``.gitignore``). Wall times of different
+sessions may come from different machines: ``ratios_per_seed`` compares only runs of one
+seed, which ran one after another on one machine.
 """
 
 from __future__ import annotations
@@ -157,7 +169,7 @@ def run_sb3(seed: int, minutes: float, eval_seconds: float, out: Path, threads: 
         w.writeheader()
         w.writerows(clock.rows)
     (out / "status.json").write_text(json.dumps({"state": "finished", "wall_time": clock.train_time(),
-                                                 "torch_threads": torch.get_num_threads()}))
+                                                 "torch_threads": torch.get_num_threads(), "machine": machine()}))
 
 
 # ----------------------------------------------------------------------------- analysis
@@ -171,6 +183,20 @@ def read_evals(folder: Path) -> list[dict[str, float]]:
     if not rows:
         raise SystemExit(f"{folder}: eval.csv has no evaluation; run longer than --eval-seconds")
     return rows
+
+
+def run_machine(folder: Path) -> dict[str, Any]:
+    """The CPU and date a run folder records (aptrl's config.json, the SB3 runs' status.json)."""
+    try:
+        config = json.loads((folder / "config.json").read_text())
+        return {"cpu": config.get("cpu", "not recorded"), "date": config.get("created", "")}
+    except (OSError, ValueError):
+        pass
+    try:
+        machine_info = json.loads((folder / "status.json").read_text()).get("machine", {})
+        return {"cpu": machine_info.get("cpu", "not recorded"), "date": machine_info.get("date", "")}
+    except (OSError, ValueError):
+        return {"cpu": "not recorded", "date": ""}
 
 
 def time_to(rows: list[dict[str, float]], target: float) -> float:
@@ -202,19 +228,34 @@ def summarise(evals: dict[tuple[str, int], list[dict[str, float]]]) -> dict[str,
         entry["final_return_sd"] = float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0
         entry["updates_mean"] = float(np.mean([r["updates"] for r in runs]))
         means[v] = entry
-    ratios: dict[str, Any] = {}
+    # per seed: the variants of one seed ran one after another on one machine (seeds are the
+    # outer loop), so these ratios hold even when seeds ran in different sessions or machines
+    seeds = sorted({s for _, s in evals})
+    per_seed = {}
+    for s in seeds:
+        values = {v: {"time_to_-300": per_run[f"{v}/seed{s}"]["time_to"][str(-300.0)],
+                      "updates_mean": per_run[f"{v}/seed{s}"]["updates"]}
+                  for v in variants if f"{v}/seed{s}" in per_run}
+        per_seed[f"seed{s}"] = ratios_of(values)
+    return {"per_run": per_run, "variants": means, "ratios": ratios_of(means), "ratios_per_seed": per_seed}
+
+
+def ratios_of(values: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """The ratios the issue names, from each variant's time to -300 and updates."""
+    ratios: dict[str, float] = {}
+    variants = sorted(values)
     for v in variants:  # the paper's regime: each strategy's time to -300 over APT's
         if v.startswith(("st-", "spt")):
             for apt in (a for a in variants if a.startswith("apt")):
-                ratios[f"{v} / {apt} time to -300"] = means[v]["time_to_-300"] / means[apt]["time_to_-300"]
-    if "sb3" in means:
+                ratios[f"{v} / {apt} time to -300"] = values[v]["time_to_-300"] / values[apt]["time_to_-300"]
+    if "sb3" in values:
         for v in variants:
             if v != "sb3":
-                ratios[f"{v} / sb3 time to -300"] = means[v]["time_to_-300"] / means["sb3"]["time_to_-300"]
-    if "st-fp32" in means and "apt2-fp32" in means:
+                ratios[f"{v} / sb3 time to -300"] = values[v]["time_to_-300"] / values["sb3"]["time_to_-300"]
+    if "st-fp32" in values and "apt2-fp32" in values:
         ratios["apt2-fp32 / st-fp32 updates in the same wall time"] = (
-            means["apt2-fp32"]["updates_mean"] / means["st-fp32"]["updates_mean"])
-    return {"per_run": per_run, "variants": means, "ratios": ratios}
+            values["apt2-fp32"]["updates_mean"] / values["st-fp32"]["updates_mean"])
+    return ratios
 
 
 def no_nan(value: Any) -> Any:
@@ -299,6 +340,8 @@ def main() -> None:
                     run_aptrl(v, seed, args.minutes, args.eval_seconds, folder, args.step_cost, args.sigma)
             evals[v, seed] = read_evals(folder)
     summary = summarise(evals)
+    for (v, seed) in evals:  # where each ran (with --reuse, perhaps another session's machine)
+        summary["per_run"][f"{v}/seed{seed}"]["machine"] = run_machine(runs / f"{v}-seed{seed}")
     summary["setup"] = {**vars(args), "targets": TARGETS, "machine_before": before, "machine_after": machine()}
     RESULTS.mkdir(parents=True, exist_ok=True)
     with (RESULTS / f"{args.name}.csv").open("w", newline="") as f:
@@ -310,7 +353,8 @@ def main() -> None:
     (RESULTS / f"{args.name}.json").write_text(json.dumps(no_nan(summary), indent=2) + "\n")
     cost = f", step cost {args.step_cost:g} s (sigma {args.sigma:g})" if args.step_cost else ""
     plot(evals, RESULTS / f"{args.name}.png", f"KS-v0, {args.minutes:g} min per run{cost}; {before['cpu']}")
-    print(json.dumps(no_nan({"variants": summary["variants"], "ratios": summary["ratios"]}), indent=2))
+    print(json.dumps(no_nan({"variants": summary["variants"], "ratios": summary["ratios"],
+                             "ratios_per_seed": summary["ratios_per_seed"]}), indent=2))
 
 
 if __name__ == "__main__":
