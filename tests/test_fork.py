@@ -36,8 +36,18 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def test_a_fork_takes_over_the_history_and_runs_its_own_schedule(tmp_path):
-    src = _source(tmp_path / "src", "thrust:0,lf:1000")
+@pytest.fixture(scope="module")
+def source(tmp_path_factory) -> Path:
+    """One source run for every fork here (forks leave it alone, which the first test checks):
+    reward stages thrust then lf from 1000, so 300 interactions of thrust; a state kept at 150;
+    patience 1 and a 1000x improvement asked for, so any second evaluation of a stage that
+    ends on a plateau is one (the source's own schedule has none)."""
+    return _source(tmp_path_factory.mktemp("fork") / "src", "thrust:0,lf:1000", checkpoint_keep=(150,),
+                   reward_patience=1, reward_min_delta=1000.0)
+
+
+def test_a_fork_takes_over_the_history_and_runs_its_own_schedule(source, tmp_path):
+    src = source
     before = {p.name: p.read_bytes() for p in src.iterdir() if p.is_file()}
     source_evals = _rows(src / "eval.csv")
     dst = tmp_path / "fork"
@@ -64,10 +74,10 @@ def test_a_fork_takes_over_the_history_and_runs_its_own_schedule(tmp_path):
     assert json.loads((dst / "status.json").read_text())["state"] == "finished"
 
 
-def test_a_fork_from_a_kept_checkpoint_before_a_stage_switch(tmp_path):
+def test_a_fork_from_a_kept_checkpoint_before_a_stage_switch(source, tmp_path):
     """``checkpoint_keep``: a state at 150 interactions outlives the run's pruning; a fork from it
     switches at 200, where the source did not, and takes over only the history up to 150."""
-    src = _source(tmp_path / "src", "thrust:0,lf:1000", checkpoint_keep=(150,))
+    src = source
     log = (src / "events.log").read_text()
     kept = re.search(r"kept checkpoint (state-\d+) at (\d+) interactions", log)
     assert kept and 150 <= int(kept.group(2)) < 200, log
@@ -75,39 +85,35 @@ def test_a_fork_from_a_kept_checkpoint_before_a_stage_switch(tmp_path):
     dst = tmp_path / "fork"
     fork(src, dst, reward="thrust:0,lf:200", interactions=400, state=kept.group(1))
     evals = _rows(dst / "eval.csv")
-    assert [(r["interactions"], r["stage"]) for r in evals[:1]] == [(r["interactions"], r["stage"])
-                                                                    for r in _rows(src / "eval.csv")[:1]]
+    assert evals[0] == _rows(src / "eval.csv")[0]
     assert [int(r["interactions"]) // 100 for r in evals] == [1, 2, 3, 4]
     # the one at 200 tests weights of the thrust stage (asked for as r_LF began), then r_LF's
     assert [r["stage"] for r in evals[2:]] == ["lf", "lf"] and evals[0]["stage"] == "thrust"
     assert json.loads((dst / "config.json").read_text())["forked_from"]["state"] == kept.group(1)
 
 
-def test_a_fork_whose_schedule_would_not_have_made_the_history_is_refused(tmp_path):
-    src = _source(tmp_path / "src", "thrust:0,lf:200")
+def test_a_fork_whose_schedule_would_not_have_made_the_history_is_refused(source, tmp_path):
     dst = tmp_path / "fork"
-    with pytest.raises(ValueError, match=r"the source ran thrust from 0, lf from 200, this reward would have run "
-                                         r"thrust from 0; fork from a state before"):
-        fork(src, dst, reward="thrust:0,lf:500", interactions=700)
-    assert not dst.exists()
+    with pytest.raises(ValueError, match=r"the source ran thrust from 0, this reward would have run thrust from 0, "
+                                         r"lf from 250; fork from a state before"):
+        fork(source, dst, reward="thrust:0,lf:250", interactions=700)
     with pytest.raises(CheckpointError, match="has no state 'state-999999'; it has state-"):
-        fork(src, dst, state="state-999999", interactions=700)
+        fork(source, dst, state="state-999999", interactions=700)
     with pytest.raises(ValueError, match="nothing would be left to run"):
-        fork(src, dst, reward="thrust:0,lf:200")
+        fork(source, dst, reward="thrust:0,lf:500")
     with pytest.raises(ValueError, match="unknown reward 'speed'"):
-        fork(src, dst, reward="speed", interactions=700)
+        fork(source, dst, reward="speed", interactions=700)
     assert not dst.exists()
 
 
-def test_a_plateau_fork_sees_the_evaluations_before_it(tmp_path):
-    """Patience 1 and a 1000x improvement required: any second evaluation of the first stage is
-    a plateau. The source's first stage had three, so a fork that would switch on its plateau
-    would have switched before the checkpoint: refused, with no folder left."""
-    src = _source(tmp_path / "src", "thrust:0,lf:5000", reward_patience=1, reward_min_delta=1000.0)
-    assert len([r for r in _rows(src / "eval.csv") if int(r["updates"]) > 0]) >= 2
+def test_a_plateau_fork_sees_the_evaluations_before_it(source, tmp_path):
+    """The source's thrust stage had three evaluations before its last checkpoint, so a fork whose
+    r_LF begins on the thrust stage's plateau would have switched before it: refused, with no
+    folder left."""
+    assert len([r for r in _rows(source / "eval.csv") if int(r["updates"]) > 0]) >= 2
     dst = tmp_path / "fork"
     with pytest.raises(ValueError, match=r"its thrust stage would have reached its plateau at evaluation \d+"):
-        fork(src, dst, reward="thrust:0,lf:plateau", interactions=600)
+        fork(source, dst, reward="thrust:0,lf:plateau", interactions=600)
     assert not dst.exists()
 
 
