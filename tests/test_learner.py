@@ -130,3 +130,44 @@ def test_a_stage_begins_on_a_plateau_of_the_test_return_and_survives_a_resume():
                         interactions=80, eval={"every": 10})
     e.ingest(r)
     assert not any(e.observe_eval("thrust", 1.0, updates=5) for _ in range(3)) and e.stage_name() == "thrust"
+
+
+def test_a_dinkelbach_stage_targets_the_last_evaluated_efficiency():
+    """r_GS with c2 = lambda c1: lambda starts at the efficiency of the last evaluation before the
+    stage, follows every evaluation of weights trained under it, relabels the buffer each time
+    and survives a resume."""
+    from aptrl.envs.rewards import GSConstants, reward_fn
+
+    c = {"c1": 10.0, "c2": 2.0, "c3": 5.0, "c4": 1.0}
+    make = lambda: make_learner(env="aptrl/ToyPropulsor-v0", reward="gs:0,dinkelbach:50", reward_constants=c,
+                                eval={"every": 10})[0]  # noqa: E731
+    learner = make()
+    info = learner.info
+    r = np.zeros(80, dtype=transition_dtype(info.obs_dim, info.act_dim, len(info.physics_keys)))
+    r["physics"][:, 0] = 1.0  # thrust
+    r["physics"][:, 1] = 4.0  # power
+    phys = {"thrust": np.array([1.0]), "power": np.array([4.0])}
+
+    def r_gs(c2):
+        return float(reward_fn("gs", GSConstants(**{**c, "c2": c2}))(phys)[0])
+
+    learner.ingest(r[:40])
+    assert np.allclose(learner.buffer.stored()["reward"], r_gs(2.0))  # r_GS: lambda = c2 / c1 = 0.2
+    learner.observe_eval("gs", 3.0, updates=5, efficiency=0.15)  # the r_GS policy's efficiency
+    assert learner.efficiency_target is None  # not in the dinkelbach stage yet
+    learner.ingest(r[40:])
+    assert learner.stage_name() == "dinkelbach" and learner.efficiency_target == pytest.approx(0.15)
+    assert np.allclose(learner.buffer.stored()["reward"], r_gs(1.5))  # c2 = 0.15 c1, every transition
+    # weights of the r_GS stage, a failed episode, no efficiency, no update since: lambda stays
+    learner.observe_eval("gs", 3.0, updates=500, efficiency=0.3)
+    learner.observe_eval("dinkelbach", 3.0, updates=500, efficiency=0.3, failed=True)
+    learner.observe_eval("dinkelbach", 3.0, updates=500, efficiency=None)
+    learner.observe_eval("dinkelbach", 3.0, updates=learner.stage_updates, efficiency=0.3)
+    assert learner.efficiency_target == pytest.approx(0.15)
+    learner.observe_eval("dinkelbach", 3.0, updates=learner.stage_updates + 1, efficiency=0.18)
+    assert learner.efficiency_target == pytest.approx(0.18)
+    assert np.allclose(learner.buffer.stored()["reward"], r_gs(1.8))
+    b = make()
+    b.load_state_dict(learner.state_dict(), r)
+    assert b.stage_name() == "dinkelbach" and b.efficiency_target == pytest.approx(0.18)
+    assert np.allclose(b.buffer.stored()["reward"], r_gs(1.8))

@@ -200,3 +200,38 @@ def test_a_run_switches_on_a_plateau_and_records_where(tmp_path):
     assert json.loads((result.run_dir / "reward_schedule.json").read_text())["spec"] == f"thrust:0,lf:{start}"
     assert reward_stages(run) == [("thrust", 0), ("lf", start)]
     assert run.evals["stage"][0] == "thrust" and run.evals["stage"][-1] == "lf"
+
+
+def test_a_dinkelbach_run_moves_its_target_with_the_test_efficiency(tmp_path):
+    """ST on the toy propulsor: r_GS, then from 150 interactions r_GS with c2 / c1 the test
+    efficiency of the latest evaluation; the target is logged, and in metrics.csv from then on."""
+    cfg = from_dict(
+        TrainConfig,
+        {
+            "env": "aptrl/ToyPropulsor-v0",
+            "strategy": "st",
+            "interactions": 400,
+            "reward": "gs:0,dinkelbach:150",
+            "reward_constants": {"c1": 10.0, "c2": 2.0, "c3": 5.0, "c4": 1.0},
+            "out": str(tmp_path / "r"),
+            "progress": False,
+            "agent": {"hidden": (16, 16), "batch_size": 16},
+            "schedule": {"learning_starts": 50, "random_steps": 50},
+            "eval": {"every": 100, "episodes": 1, "wait": True},
+        },
+    )
+    result = train(cfg)
+    log = (result.run_dir / "events.log").read_text()
+    with open(result.run_dir / "eval.csv", newline="") as f:
+        evals = list(csv.DictReader(f))
+    first = float(evals[0]["test_efficiency_final"])  # at 100, the last evaluation before the stage
+    assert f"dinkelbach efficiency target {first:.6g} (the test efficiency of the last evaluation)" in log, log
+    later = [r for r in evals if r["stage"] == "dinkelbach"]
+    assert later, evals  # weights trained under the stage were evaluated, and each moved the target
+    for row in later:
+        eta = float(row["test_efficiency_final"])
+        assert f"-> {eta:.6g} (the test efficiency after {row['updates']} updates)" in log
+    with open(result.run_dir / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    targets = [r["efficiency_target"] for r in rows if r["stage"] == "dinkelbach"]
+    assert targets and all(targets) and not any(r["efficiency_target"] for r in rows if r["stage"] == "gs")

@@ -239,7 +239,7 @@ def reward_figure(run: Run, out: Path) -> Path:
     x = ev["interactions"][order]
     failed = (ev["test_failed"][order] > 0) if "test_failed" in ev else np.zeros(len(x), dtype=bool)
     eta = np.where(failed, np.nan, ev["test_efficiency_final"][order])  # mean over the test episodes
-    curves = {"gs": ("r_GS", "C4"), "lf": ("r_LF", "C1")}
+    curves = {"gs": ("r_GS", "C4"), "lf": ("r_LF", "C1"), "dinkelbach": ("r_GS, Dinkelbach's lambda", "C2")}
     spans = reward_stages(run)
     stage = np.asarray([str(v) for v in ev["stage"]])[order] if "stage" in ev else np.full(len(x), "")
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))

@@ -20,12 +20,20 @@ Rewards (paper section 3.3-3.4 and 4.2):
   (eq. ``converting``; eta_0 := 0);
 - ``naive_ratio``: r_i = F_T,i / P_i (eq. ``def_eff:rubbish``). Unstable where |P_i| is
   small and wrong in sign where P_i < 0: kept only to reproduce the discussion section.
+- ``dinkelbach`` [ours, not the paper's]: r_GS with ``c2 = lambda c1``, ``lambda`` the efficiency
+  of the latest evaluated policy, raised or lowered with every evaluation by the learner
+  (:meth:`~aptrl.training.learner.Learner.observe_eval`). To first order r_GS is
+  ``sum F_T - (c2 / c1) sum P`` (docs/physics.md, "What r_GS and r_LF optimise"), the
+  parametric problem of Dinkelbach's method for the ratio ``sum F_T / sum P``: at ``lambda =
+  eta`` of the current policy its gradient is ``sum P`` times the gradient of the efficiency,
+  so the return rewards a more efficient ray, not a quieter one as r_GS does while the policy
+  is below the calibrated ``c2 / c1``. Given constants alone (the evaluator), it is r_GS.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -58,6 +66,11 @@ def gs(p: Physics, c: GSConstants | None = None) -> np.ndarray:
     return c.c3 * (c.c1 * f - c.c2 * pw) / (c.c1**2 + c.c1 * pw) + c.c4
 
 
+def dinkelbach_constants(c: GSConstants, efficiency: float) -> GSConstants:
+    """r_GS's constants with the efficiency target ``c2 / c1`` set to ``efficiency``."""
+    return replace(c, c2=float(efficiency) * c.c1)
+
+
 def efficiency_increment(p: Physics, c: GSConstants | None = None) -> np.ndarray:
     f = np.asarray(p["thrust"], dtype=np.float64)
     pw = np.asarray(p["power"], dtype=np.float64)
@@ -81,6 +94,7 @@ REWARDS: dict[str, Callable[[Physics, GSConstants | None], np.ndarray]] = {
     "gs": gs,
     "efficiency_increment": efficiency_increment,
     "naive_ratio": naive_ratio,
+    "dinkelbach": gs,  # with the learner's moving c2 (dinkelbach_constants)
 }
 
 REQUIRED_KEYS = {
@@ -89,6 +103,7 @@ REQUIRED_KEYS = {
     "gs": ("thrust", "power"),
     "efficiency_increment": ("thrust", "power", "thrust_cum", "power_cum"),
     "naive_ratio": ("thrust", "power"),
+    "dinkelbach": ("thrust", "power"),
 }
 
 

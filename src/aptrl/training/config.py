@@ -179,7 +179,8 @@ class TrainConfig:
     """Overrides of the algorithm's config (see ``aptrl train --algo ALGO --help`` for the fields)."""
     reward: str = ""
     """Reward computed by the learner from the env's physical quantities, replacing the env's own: a name
-    (thrust, lf, gs, efficiency_increment, naive_ratio), a GSLF schedule ``gs:0,lf:40000`` (stage starts in
+    (thrust, lf, gs, efficiency_increment, naive_ratio, dinkelbach: r_GS whose c2 / c1 follows the last test
+    efficiency), a GSLF schedule ``gs:0,lf:40000`` (stage starts in
     interactions; the buffer is relabelled at each switch), ``gslf`` (gs for the first half, lf after), or a
     stage that begins when the test return of the one before stops improving: ``gs:0,lf:plateau``
     (``lf:plateau:45000``: at 45000 at the latest; see ``reward_patience``)."""

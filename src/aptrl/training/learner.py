@@ -14,6 +14,7 @@ two-sided :class:`~aptrl.training.limiter.RateLimiter`, and the runner also asks
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -23,7 +24,7 @@ import torch
 
 from aptrl.agents import config_class, make_agent
 from aptrl.config import from_dict
-from aptrl.envs.rewards import GSConstants, PlateauTracker, RewardSchedule, reward_fn
+from aptrl.envs.rewards import GSConstants, PlateauTracker, RewardSchedule, dinkelbach_constants, reward_fn
 from aptrl.replay.buffer import ReplayBuffer
 from aptrl.replay.prefetch import BatchPrefetcher, DirectSampler, batch_source
 from aptrl.training.config import TrainConfig
@@ -80,6 +81,9 @@ class Learner:
         self.reward_constants: GSConstants | None = None
         self.stage = 0
         self._reward_fns: dict[str, Callable[[dict[str, np.ndarray]], np.ndarray]] = {}
+        # the dinkelbach stage's efficiency target, and the latest evaluated efficiency
+        self.efficiency_target: float | None = None
+        self.last_efficiency: float | None = None
         if not cfg.reward:
             return
         self.reward_schedule = RewardSchedule.parse(cfg.reward, cfg.interactions)
@@ -93,6 +97,19 @@ class Learner:
                 f"(its physics_keys: {list(self.info.physics_keys)})"
             )
         self._reward_fns = {n: reward_fn(n, self.reward_constants) for n in self.reward_schedule.names()}
+        if self.stage_name() == "dinkelbach":  # from the start: the calibrated c2 / c1 first
+            self._set_efficiency_target(self.reward_constants.c2 / self.reward_constants.c1, "the calibrated c2 / c1")
+
+    def _set_efficiency_target(self, efficiency: float, why: str) -> None:
+        """The dinkelbach stage's lambda (its reward is r_GS with c2 = lambda c1); the buffer is
+        relabelled when that stage is in force."""
+        assert self.reward_constants is not None
+        old, self.efficiency_target = self.efficiency_target, float(efficiency)
+        self._reward_fns["dinkelbach"] = reward_fn("gs", dinkelbach_constants(self.reward_constants, efficiency))
+        if self.stage_name() == "dinkelbach" and self.buffer.size:
+            self.buffer.relabel(self._reward_fns["dinkelbach"])
+        before = "" if old is None else f"{old:.6g} -> "
+        self.log(f"dinkelbach efficiency target {before}{efficiency:.6g} ({why})")
 
     def stage_name(self) -> str:
         return self.reward_schedule.stages[self.stage][0] if self.reward_schedule else "env"
@@ -103,16 +120,28 @@ class Learner:
         phys = {k: records["physics"][:, i] for i, k in enumerate(keys)}
         records["reward"] = self._reward_fns[self.stage_name()](phys)
 
-    def observe_eval(self, stage: str, test_return: float, updates: int, failed: bool = False) -> bool:
+    def observe_eval(self, stage: str, test_return: float, updates: int, failed: bool = False,
+                     efficiency: float | None = None) -> bool:
         """An evaluation's test return (under the reward ``stage`` its weights were trained
-        on, after ``updates`` updates). If the next stage begins on a plateau and this
-        stage's return has stopped improving, the next stage begins now; True then.
+        on, after ``updates`` updates) and test efficiency (mean over its episodes, where the
+        env reports one). If the next stage begins on a plateau and this stage's return has
+        stopped improving, the next stage begins now; True then.
+
+        A dinkelbach stage takes the efficiency of every evaluation of weights trained under
+        it as its new target (Dinkelbach's step: lambda = the ratio the last policy reached);
+        it begins with the efficiency of the latest evaluation before it.
 
         Counted only are evaluations of weights updated under this stage (``updates`` above
         the count at its start: before any update, a deterministic env gives the same return
         every time, which is no plateau) whose test episodes all ran through. No stage
         begins once the interaction budget is used up (an evaluation of the final policy)."""
         schedule = self.reward_schedule
+        good = not failed and efficiency is not None and np.isfinite(efficiency)
+        if good:
+            self.last_efficiency = float(efficiency)  # type: ignore[arg-type]
+        if (good and stage == "dinkelbach" and self.stage_name() == "dinkelbach"
+                and updates > self.stage_updates):
+            self._set_efficiency_target(float(efficiency), f"the test efficiency after {updates} updates")  # type: ignore[arg-type]
         nxt = self.stage + 1
         if schedule is None or nxt not in schedule.on_plateau or stage != self.stage_name():
             return False
@@ -128,13 +157,18 @@ class Learner:
         self._advance_stage()
         return True
 
-    def replay_plateau(self, evals: list[dict[str, Any]]) -> None:
-        """After a load with another reward (:mod:`.fork`): the plateau tracker of the stage in
-        force as if this schedule had run from the start, from the run's evaluation rows
-        (``eval.csv``, oldest first). Raises ValueError when this schedule's next stage would
-        already have begun on a plateau before the checkpoint: that run is not this one."""
+    def replay_evals(self, evals: list[dict[str, Any]]) -> None:
+        """After a load: what the learner knows of the run's evaluations (``eval.csv`` rows as of
+        the checkpoint, oldest first): the latest test efficiency (which a checkpoint of an older
+        aptrl did not keep, and a dinkelbach stage begins with), and after a load with another
+        reward (:mod:`.fork`) the plateau tracker of the stage in force as if this schedule had
+        run from the start. Raises ValueError when this schedule's next stage would already
+        have begun on a plateau before the checkpoint: that run is not this one."""
+        good = [r for r in evals if not float(r.get("test_failed") or 0) > 0 and r.get("test_efficiency_final")]
+        if good and self.last_efficiency is None:
+            self.last_efficiency = float(good[-1]["test_efficiency_final"])
         schedule = self.reward_schedule
-        if schedule is None or self.stage + 1 not in schedule.on_plateau:
+        if not self.reward_changed or schedule is None or self.stage + 1 not in schedule.on_plateau:
             return
         name, start = schedule.stages[self.stage]
         self.plateau.reset()
@@ -158,6 +192,13 @@ class Learner:
         self.stage = stage
         self.stage_updates = self.agent.updates
         self.plateau.reset()
+        if self.stage_name() == "dinkelbach":  # relabels the buffer with its target
+            assert self.reward_constants is not None
+            if self.last_efficiency is not None:
+                self._set_efficiency_target(self.last_efficiency, "the test efficiency of the last evaluation")
+            else:
+                self._set_efficiency_target(self.reward_constants.c2 / self.reward_constants.c1,
+                                            "no evaluation yet: the calibrated c2 / c1")
         self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.log(
             f"reward stage {stage}: {self.stage_name()} from {self.interactions} interactions "
@@ -296,6 +337,8 @@ class Learner:
             "plateau": self.plateau.state() if self.reward_schedule else {},
             "reward_config": self.cfg.reward,
             "stage_updates": self.stage_updates if self.reward_schedule else 0,
+            "efficiency_target": math.nan if self.efficiency_target is None else self.efficiency_target,
+            "last_efficiency": math.nan if self.last_efficiency is None else self.last_efficiency,
             "updates_since_publish": self._updates_since_publish,
             "buffer_rng": repr(self.buffer.rng.bit_generator.state),
             "torch_rng": torch.get_rng_state(),
@@ -324,9 +367,15 @@ class Learner:
                 self.reward_schedule = RewardSchedule.parse(state["reward_schedule"], self.cfg.interactions)
             else:  # resumed with another reward (a fork): its schedule decides the stage in force
                 self.stage = self.reward_schedule.stage(self.interactions)
-                self.plateau.reset()  # until replay_plateau shows it the run's evaluations
+                self.plateau.reset()  # until replay_evals shows it the run's evaluations
                 self.reward_changed = True
         self._updates_since_publish = int(state["updates_since_publish"])
+        last = float(state.get("last_efficiency", math.nan))
+        self.last_efficiency = last if math.isfinite(last) else None
+        target = float(state.get("efficiency_target", math.nan))
+        if self.reward_schedule is not None and "dinkelbach" in self._reward_fns and math.isfinite(target):
+            self.efficiency_target = None  # restored, not changed
+            self._set_efficiency_target(target, "restored from the checkpoint")
         if self.reward_schedule is not None and self.buffer.size:
             self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.unflushed = []

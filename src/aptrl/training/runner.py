@@ -243,11 +243,13 @@ class Runner:
 
     def record_evals(self, done: list[tuple[EvalRequest, dict[str, float]]]) -> None:
         """Log finished evaluations and show them to the learner (a reward stage may begin
-        on a plateau of the test return)."""
+        on a plateau of the test return; a dinkelbach stage takes its test efficiency)."""
         self.telemetry.write_evals(done)
         for req, summary in done:
+            efficiency = summary.get("test_efficiency_final")
             if self.learner.observe_eval(req.stage, float(summary["test_return"]), req.updates,
-                                         bool(summary.get("test_failed", 0))):
+                                         bool(summary.get("test_failed", 0)),
+                                         None if efficiency is None else float(efficiency)):
                 self.write_reward_schedule()
 
     def write_reward_schedule(self) -> None:

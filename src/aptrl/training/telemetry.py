@@ -184,6 +184,8 @@ class Telemetry:
             "evaluator_restarts": evaluator_restarts,
             "eval_skipped": eval_skipped,
             "stage": learner.stage_name(),
+            # the dinkelbach stage's lambda (a column from the first row that has one)
+            **({} if learner.efficiency_target is None else {"efficiency_target": learner.efficiency_target}),
             **learner.last_agent_metrics,
         }
         self.metrics_log.write(row)

@@ -91,8 +91,7 @@ class Trainer:
         self.learner.load_state_dict(state, records)
         counts = meta["telemetry"]
         next_eval = self.telemetry.cut_to(counts["metrics_rows"], counts["eval_rows"])
-        if self.learner.reward_changed:  # a fork: a plateau stage sees the evaluations before it
-            self.learner.replay_plateau(self.telemetry.eval_log.rows)
+        self.learner.replay_evals(self.telemetry.eval_log.rows)  # a fork's plateau stage sees them too
         self.runner.restore(meta["runner"], next_eval, meta.get("pending_evals", []),
                             state.get("pending_eval_weights", []))
         self.telemetry.start_clock(float(meta["wall_time"]), self.learner.interactions, self.learner.updates)
