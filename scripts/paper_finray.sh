@@ -8,11 +8,13 @@
 #
 # NAME is TASK-sSEED, TASK one of thrust, gslf (the paper's two tasks), effinc
 # (efficiency_increment), plateau (gs:0,lf:plateau), gslong (gs:0,lf:45000), lfonly (r_LF
-# throughout). Default: the six runs of the two tasks, then the four alternatives.
+# throughout), dinkel (gs:0,dinkelbach:30000: r_GS, then r_GS with its efficiency target moved
+# to the last test efficiency; ours, not the paper's). Default: the six runs of the two tasks,
+# then the five alternatives.
 # To stop cleanly: touch "$RUNS/STOP", then kill -INT the running `aptrl train`/`aptrl resume`
 # (it writes a checkpoint and marks the run interrupted); the script then stops too.
 #
-# gslong and plateau differ from gslf only after its r_GS stage, so they are forks
+# gslong, plateau and dinkel differ from gslf only after its r_GS stage, so they are forks
 # (`aptrl fork`) of gslf-sSEED from its last checkpoint before the switch at 30,000 (kept with
 # --checkpoint-keep; or in $RUNS/forks/gslf-sSEED-pre30k, a copy of that state), when there
 # is one: the three share their r_GS stage exactly. Without one they train from the start.
@@ -45,7 +47,7 @@ PY
 }
 runs=("$@")
 [ ${#runs[@]} -eq 0 ] && runs=(thrust-s0 gslf-s0 thrust-s1 gslf-s1 thrust-s2 gslf-s2
-                               effinc-s0 plateau-s0 gslong-s0 lfonly-s0)
+                               effinc-s0 plateau-s0 gslong-s0 lfonly-s0 dinkel-s0)
 for name in "${runs[@]}"; do
   dir=$RUNS/p13-$name
   task=${name%-s*}; seed=${name##*-s}
@@ -56,13 +58,14 @@ for name in "${runs[@]}"; do
     plateau) reward=gs:0,lf:plateau ;;
     gslong) reward=gs:0,lf:45000 ;;
     lfonly) reward=lf ;;
-    *) echo "unknown task in $name (thrust, gslf, effinc, plateau, gslong, lfonly)"; exit 2 ;;
+    dinkel) reward=gs:0,dinkelbach:30000 ;;
+    *) echo "unknown task in $name (thrust, gslf, effinc, plateau, gslong, lfonly, dinkel)"; exit 2 ;;
   esac
   if [ -f "$dir/status.json" ] && grep -q '"finished"' "$dir/status.json"; then
     echo "$(date -u +%T) $name finished already"; continue
   fi
   src=""; state=""
-  if [ "$task" = gslong ] || [ "$task" = plateau ]; then
+  if [ "$task" = gslong ] || [ "$task" = plateau ] || [ "$task" = dinkel ]; then
     for d in "$RUNS/p13-gslf-s$seed" "$RUNS/forks/gslf-s$seed-pre30k"; do
       [ -d "$d/checkpoints" ] || continue
       state=$(state_before_switch "$d")
