@@ -199,7 +199,8 @@ class Learner:
             else:
                 self._set_efficiency_target(self.reward_constants.c2 / self.reward_constants.c1,
                                             "no evaluation yet: the calibrated c2 / c1")
-        self.buffer.relabel(self._reward_fns[self.stage_name()])
+        else:
+            self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.log(
             f"reward stage {stage}: {self.stage_name()} from {self.interactions} interactions "
             f"({self.agent.updates} updates); {self.buffer.size} stored transitions relabelled"
