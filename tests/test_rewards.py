@@ -224,8 +224,11 @@ def test_a_dinkelbach_run_moves_its_target_with_the_test_efficiency(tmp_path):
     log = (result.run_dir / "events.log").read_text()
     with open(result.run_dir / "eval.csv", newline="") as f:
         evals = list(csv.DictReader(f))
-    first = float(evals[0]["test_efficiency_final"])  # at 100, the last evaluation before the stage
-    assert f"dinkelbach efficiency target {first:.6g} (the test efficiency of the last evaluation)" in log, log
+    # it begins with the efficiency of the evaluation at 100 if that came back before 150 (the
+    # evaluator is a process of its own, starting up), else with the calibrated c2 / c1 = 0.2
+    first = float(evals[0]["test_efficiency_final"])
+    assert (f"dinkelbach efficiency target {first:.6g} (the test efficiency of the last evaluation)" in log
+            or "dinkelbach efficiency target 0.2 (no evaluation yet: the calibrated c2 / c1)" in log), log
     later = [r for r in evals if r["stage"] == "dinkelbach"]
     assert later, evals  # weights trained under the stage were evaluated, and each moved the target
     for row in later:
