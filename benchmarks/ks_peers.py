@@ -163,7 +163,8 @@ def run_sb3(seed: int, minutes: float, eval_seconds: float, out: Path, threads: 
                 policy_kwargs={"net_arch": [512, 512]}, seed=seed, device="cpu", verbose=0)
     clock = Clocked()
     model.learn(total_timesteps=10**9, callback=clock)
-    clock.evaluate(clock.train_time())  # the final policy, as aptrl does
+    if not clock.rows or clock.rows[-1]["interactions"] != model.num_timesteps:
+        clock.evaluate(clock.train_time())  # the final policy, as aptrl does (unless just evaluated)
     with (out / "eval.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(clock.rows[0]))
         w.writeheader()
