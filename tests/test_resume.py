@@ -67,6 +67,7 @@ def _newest(run: Path):
     return Checkpointer(run / "checkpoints", 10**6).load()
 
 
+@pytest.mark.slow  # 65 s; the default run kills and resumes a run in the in-flight evaluation test below
 def test_sigkill_at_three_moments_then_resume(tmp_path):
     run = tmp_path / "run"
     env = {**os.environ}
