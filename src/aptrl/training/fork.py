@@ -27,7 +27,6 @@ import json
 import shutil
 import time
 from pathlib import Path
-from typing import Any
 
 from aptrl.config import from_dict
 from aptrl.envs.rewards import NEVER, RewardSchedule
@@ -35,6 +34,7 @@ from aptrl.provenance import provenance
 from aptrl.training.checkpointer import Checkpointer
 from aptrl.training.config import TrainConfig
 from aptrl.training.runner import TrainResult
+from aptrl.training.trainer import Trainer, continued_values
 
 # What a fork leaves behind of its source: the checkpoints are copied state by state, and
 # the rest describes the source's processes and state, not the fork's.
@@ -73,18 +73,8 @@ def fork(source: str | Path, out: str | Path, reward: str | None = None, interac
     if dst.exists() and any(dst.iterdir()):
         raise FileExistsError(f"{dst} already exists and is not empty; choose another --out")
     saved = json.loads((src / "config.json").read_text())
-    values: dict[str, Any] = dict(saved["config"])
-    values.pop("env_info", None)
-    old_reward, old_budget = str(values.get("reward", "")), int(values["interactions"])
-    if interactions is not None:
-        if reward is None and old_reward.strip() == "gslf":
-            values["reward"] = RewardSchedule.parse("gslf", old_budget).spec()  # keep its switch
-        values["interactions"] = int(interactions)
-    if reward is not None:
-        values["reward"] = reward
-    if time_limit is not None:
-        values["time_limit"] = float(time_limit)
-    values["out"] = str(dst)
+    old_reward, old_budget = str(saved["config"].get("reward", "")), int(saved["config"]["interactions"])
+    values = continued_values(saved["config"], dst, interactions, time_limit, reward)
     cfg = from_dict(TrainConfig, values)  # a bad reward or budget is refused here, before any copy
     cfg.validate()
 
@@ -134,8 +124,6 @@ def fork(source: str | Path, out: str | Path, reward: str | None = None, interac
         dst.rmdir()  # empty (checked above)
     tmp.rename(dst)
     del learner_state, loaded  # the agent is loaded again by the fork's trainer
-
-    from aptrl.training.trainer import Trainer
 
     try:
         trainer = Trainer(cfg, resume=True)

@@ -207,16 +207,26 @@ def resume(run_dir: str | Path, interactions: int | None = None, time_limit: flo
     import json
 
     meta = json.loads((Path(run_dir) / "config.json").read_text())
-    values = dict(meta["config"])
+    cfg = from_dict(TrainConfig, continued_values(meta["config"], run_dir, interactions, time_limit))
+    return Trainer(cfg, resume=True).run()
+
+
+def continued_values(saved: dict[str, Any], out: str | Path, interactions: int | None = None,
+                     time_limit: float | None = None, reward: str | None = None) -> dict[str, Any]:
+    """The config values of a run that goes on from ``saved`` (a ``config.json`` "config") in
+    ``out``, with new totals and, for a fork, another reward; for :func:`resume` and
+    :func:`~aptrl.training.fork.fork`."""
+    values = dict(saved)
     values.pop("env_info", None)
-    values["out"] = str(run_dir)
+    values["out"] = str(out)
     if interactions is not None:
-        if str(values.get("reward", "")).strip() == "gslf":
+        if reward is None and str(values.get("reward", "")).strip() == "gslf":
             # gslf switches at half the budget: keep the switch of the run as it was planned
             # (the buffer was relabelled there), not half of the new budget
             values["reward"] = RewardSchedule.parse("gslf", int(values["interactions"])).spec()
-        values["interactions"] = interactions
+        values["interactions"] = int(interactions)
+    if reward is not None:
+        values["reward"] = reward
     if time_limit is not None:
-        values["time_limit"] = time_limit
-    cfg = from_dict(TrainConfig, values)
-    return Trainer(cfg, resume=True).run()
+        values["time_limit"] = float(time_limit)
+    return values
