@@ -97,16 +97,24 @@ class Learner:
                 f"(its physics_keys: {list(self.info.physics_keys)})"
             )
         self._reward_fns = {n: reward_fn(n, self.reward_constants) for n in self.reward_schedule.names()}
-        if self.stage_name() == "dinkelbach":  # from the start: the calibrated c2 / c1 first
-            self._set_efficiency_target(self.reward_constants.c2 / self.reward_constants.c1, "the calibrated c2 / c1")
+        if self.stage_name() == "dinkelbach":  # from the start
+            self._set_efficiency_target(*self._first_efficiency_target())
 
-    def _set_efficiency_target(self, efficiency: float, why: str) -> None:
+    def _first_efficiency_target(self) -> tuple[float, str]:
+        """The lambda a dinkelbach stage begins with, and why: the latest test efficiency, or
+        with none yet the calibrated c2 / c1."""
+        if self.last_efficiency is not None:
+            return self.last_efficiency, "the test efficiency of the last evaluation"
+        assert self.reward_constants is not None
+        return self.reward_constants.c2 / self.reward_constants.c1, "no evaluation yet: the calibrated c2 / c1"
+
+    def _set_efficiency_target(self, efficiency: float, why: str, relabel: bool = True) -> None:
         """The dinkelbach stage's lambda (its reward is r_GS with c2 = lambda c1); the buffer is
-        relabelled when that stage is in force."""
+        relabelled when that stage is in force (unless the caller relabels it)."""
         assert self.reward_constants is not None
         old, self.efficiency_target = self.efficiency_target, float(efficiency)
         self._reward_fns["dinkelbach"] = reward_fn("gs", dinkelbach_constants(self.reward_constants, efficiency))
-        if self.stage_name() == "dinkelbach" and self.buffer.size:
+        if relabel and self.stage_name() == "dinkelbach" and self.buffer.size:
             self.buffer.relabel(self._reward_fns["dinkelbach"])
         before = "" if old is None else f"{old:.6g} -> "
         self.log(f"dinkelbach efficiency target {before}{efficiency:.6g} ({why})")
@@ -136,12 +144,10 @@ class Learner:
         every time, which is no plateau) whose test episodes all ran through. No stage
         begins once the interaction budget is used up (an evaluation of the final policy)."""
         schedule = self.reward_schedule
-        good = not failed and efficiency is not None and np.isfinite(efficiency)
-        if good:
-            self.last_efficiency = float(efficiency)  # type: ignore[arg-type]
-        if (good and stage == "dinkelbach" and self.stage_name() == "dinkelbach"
-                and updates > self.stage_updates):
-            self._set_efficiency_target(float(efficiency), f"the test efficiency after {updates} updates")  # type: ignore[arg-type]
+        if not failed and efficiency is not None and math.isfinite(efficiency):
+            self.last_efficiency = float(efficiency)
+            if stage == "dinkelbach" and self.stage_name() == "dinkelbach" and updates > self.stage_updates:
+                self._set_efficiency_target(efficiency, f"the test efficiency after {updates} updates")
         nxt = self.stage + 1
         if schedule is None or nxt not in schedule.on_plateau or stage != self.stage_name():
             return False
@@ -192,15 +198,9 @@ class Learner:
         self.stage = stage
         self.stage_updates = self.agent.updates
         self.plateau.reset()
-        if self.stage_name() == "dinkelbach":  # relabels the buffer with its target
-            assert self.reward_constants is not None
-            if self.last_efficiency is not None:
-                self._set_efficiency_target(self.last_efficiency, "the test efficiency of the last evaluation")
-            else:
-                self._set_efficiency_target(self.reward_constants.c2 / self.reward_constants.c1,
-                                            "no evaluation yet: the calibrated c2 / c1")
-        else:
-            self.buffer.relabel(self._reward_fns[self.stage_name()])
+        if self.stage_name() == "dinkelbach":
+            self._set_efficiency_target(*self._first_efficiency_target(), relabel=False)
+        self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.log(
             f"reward stage {stage}: {self.stage_name()} from {self.interactions} interactions "
             f"({self.agent.updates} updates); {self.buffer.size} stored transitions relabelled"
@@ -376,7 +376,7 @@ class Learner:
         target = float(state.get("efficiency_target", math.nan))
         if self.reward_schedule is not None and "dinkelbach" in self._reward_fns and math.isfinite(target):
             self.efficiency_target = None  # restored, not changed
-            self._set_efficiency_target(target, "restored from the checkpoint")
+            self._set_efficiency_target(target, "restored from the checkpoint", relabel=False)  # relabelled below
         if self.reward_schedule is not None and self.buffer.size:
             self.buffer.relabel(self._reward_fns[self.stage_name()])
         self.unflushed = []
