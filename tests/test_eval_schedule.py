@@ -26,7 +26,8 @@ def test_evaluations_follow_the_clock_not_the_interactions(tmp_path):
             "progress": False,
             "schedule": {"learning_starts": 50, "random_steps": 50},
             # every 50 interactions would be dozens of evaluations; the clock schedule replaces it
-            "eval": {"every": 50, "every_seconds": 1.0, "episodes": 1},
+            # wait: a due evaluation is not skipped while a slow first one (a fresh evaluator) runs
+            "eval": {"every": 50, "every_seconds": 1.0, "episodes": 1, "wait": True},
         },
     )
     result = train(cfg)
