@@ -35,10 +35,14 @@ def test_evaluations_follow_the_clock_not_the_interactions(tmp_path):
         rows = list(csv.DictReader(f))
     times = [float(r["wall_time"]) for r in rows]
     periodic, final = times[:-1], times[-1]
-    # one evaluation per elapsed second (the final one at the time limit comes on its own)
-    assert 2 <= len(periodic) <= 4, times
-    for k, t in enumerate(periodic, start=1):
-        assert k <= t < k + 1, times
+    # at most one evaluation per elapsed second, the first at 1 s (the final one at the time
+    # limit comes on its own). Not exactly one per second: with eval.wait the trainer waits for
+    # the running evaluation, and a fresh evaluator process can take seconds to start (4 s on
+    # a slow 2-core machine), so due evaluations meanwhile come as one, late.
+    slots = [int(t // 1.0) for t in periodic]
+    assert periodic and 1.0 <= periodic[0] < 2.0, times
+    assert all(a < b for a, b in zip(slots, slots[1:])), times
+    assert len(periodic) <= int(final), times
     assert final >= 4.0 and int(rows[-1]["interactions"]) == result.interactions
 
 

@@ -1,5 +1,10 @@
 """SAC, TD3 and DDPG, each through ST, SPT and APT, with the learner's speed options set,
-through the public entry point ``train(TrainConfig(...))`` on the tiny target env."""
+through the public entry point ``train(TrainConfig(...))`` on the tiny target env.
+
+The default run has SAC through all three strategies and TD3 and DDPG through APT (the
+strategies' code is the same for every algorithm); the rest of the matrix, and SAC compiled
+through ``train`` (tens of seconds of compilation; compiled against eager updates is in
+test_learner_speed), are ``-m slow``."""
 
 from __future__ import annotations
 
@@ -17,21 +22,30 @@ from aptrl.training.config import TrainConfig
 from aptrl.training.trainer import train
 
 PRECISION = "bf16" if execution.cpu_bf16_matmul() is not None else "fp32"
-# compile on for SAC, the paper's learner, where this machine can compile; TD3's compiled
-# update (DDPG's is the same code) is checked against eager in test_learner_speed
-COMPILE = execution.compile_problem(torch.device("cpu")) is None
+CAN_COMPILE = execution.compile_problem(torch.device("cpu")) is None
+STRATEGIES = [("st", 1), ("spt", 2), ("apt", 2)]
+CASES = [
+    pytest.param(algo, strategy, workers, False, id=f"{algo}-{strategy}-{workers}",
+                 marks=() if algo == "sac" or strategy == "apt" else pytest.mark.slow)
+    for algo in ("sac", "td3", "ddpg")
+    for strategy, workers in STRATEGIES
+] + [
+    pytest.param("sac", "st", 1, True, id="sac-st-1-compiled", marks=[
+        pytest.mark.slow, pytest.mark.skipif(not CAN_COMPILE, reason="torch.compile unusable here")]),
+]
 
 
-@pytest.mark.parametrize("strategy, workers", [("st", 1), ("spt", 2), ("apt", 2)])
-@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
-def test_every_algorithm_trains_with_the_speed_options(tmp_path: Path, algo: str, strategy: str, workers: int) -> None:
+@pytest.mark.parametrize("algo, strategy, workers, compile_", CASES)
+def test_every_algorithm_trains_with_the_speed_options(
+    tmp_path: Path, algo: str, strategy: str, workers: int, compile_: bool
+) -> None:
     options = {
         "hidden": [32, 32],
         "batch_size": 32,
         "device": "cpu",
         "precision": PRECISION,
         "adam": "fused",
-        "compile": COMPILE and algo == "sac",
+        "compile": compile_,
         "prefetch": 2,
     }
     cfg = from_dict(

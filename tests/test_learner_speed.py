@@ -1,6 +1,6 @@
 """The learner's speed options (precision, Adam kernel, compile, threads, no-sync metrics)
 and the background batch prefetcher. Small networks keep each test to seconds; the
-compile tests compile two small graphs each (tens of seconds on a cold cache)."""
+compile tests compile two small graphs each (tens of seconds on a cold cache) and are ``-m slow``."""
 
 from __future__ import annotations
 
@@ -139,6 +139,7 @@ def test_compile_on_an_unsupported_python_is_refused(monkeypatch: pytest.MonkeyP
 
 
 # ---------------------------------------------------------------------------- compile
+@pytest.mark.slow  # 25-50 s of compilation each on a 2-core machine; compile is off by default
 @needs_compile
 @pytest.mark.parametrize("algo", ["sac", "td3"])  # DDPG is TD3's code with its additions off
 def test_compiled_update_gives_the_eager_losses(algo: str) -> None:

@@ -91,11 +91,12 @@ def _lower_edge(rows: list[dict[str, float]]) -> np.ndarray:
 def test_slow_learner_keeps_the_band_because_workers_pause(tmp_path):
     """A learner far slower than its workers (big networks, 1 ms env steps): without the
     band its UTD falls far below 0.5; with it, every metrics row stays within the band."""
+    N = 1200  # interactions per run; 1000 after learning starts
     common = {
         "strategy": "apt",
         "workers": 2,
         "step_cost": 0.001,
-        "interactions": 2000,
+        "interactions": N,
         "agent": {"hidden": (256, 256), "batch_size": 256, "prefetch": 2},
         "learner_threads": 1,
         "metrics_interval": 0.2,
@@ -109,11 +110,11 @@ def test_slow_learner_keeps_the_band_because_workers_pause(tmp_path):
     # one step per worker and a drain's worth of rows
     assert np.all(updates >= _lower_edge(rows) - 2 * BAND["update_chunk"] - 20), list(zip(interactions, updates))
     assert np.all(updates <= np.maximum(interactions - BAND["learning_starts"], 0))  # and never above the target
-    assert result.updates >= 0.5 * (2000 - 200) - 2 * BAND["update_chunk"]
+    assert result.updates >= 0.5 * (N - 200) - 2 * BAND["update_chunk"]
     assert max(r["worker_paused"] for r in rows) > 0.2  # the workers did pause
 
     free = train(cfg_of(out=str(tmp_path / "free"), schedule={**BAND, "min_utd": "off"}, **common))
-    assert free.updates < 0.5 * (2000 - 200)  # the same run without the band falls below it
+    assert free.updates < 0.5 * (N - 200)  # the same run without the band falls below it
     assert all(r["worker_paused"] == 0 for r in _metrics(free.run_dir))
 
 

@@ -33,7 +33,8 @@ def ray_instance():
     ray.shutdown()
 
 
-@pytest.mark.parametrize("strategy, workers", [("apt", 2), ("spt", 2)])
+# SPT's Ray actors (25 s here) in -m slow: the actors and their transport are APT's
+@pytest.mark.parametrize("strategy, workers", [("apt", 2), pytest.param("spt", 2, marks=pytest.mark.slow)])
 def test_strategies_run_with_workers_as_ray_actors(tmp_path, ray_instance, strategy, workers):
     # a 5 ms step paces the workers: free, they can take all 600 steps before the learner's
     # first published weights reach them (which is APT working, but leaves nothing to check)
@@ -52,7 +53,7 @@ def test_strategies_run_with_workers_as_ray_actors(tmp_path, ray_instance, strat
         assert lags and max(lags) <= 1.0
 
 
-@pytest.mark.parametrize("strategy", ["apt", "spt"])
+@pytest.mark.parametrize("strategy", ["apt", pytest.param("spt", marks=pytest.mark.slow)])
 def test_a_dead_ray_actor_is_replaced(tmp_path, ray_instance, strategy):
     """The actor dies after its random phase (50 steps each); its replacement acts with the
     learner's weights at once, and in SPT steps the permits the dead one still owed."""
@@ -120,6 +121,7 @@ def test_row_buffer_waits_when_full_and_take_frees_it():
     assert buffer.push_row(np.zeros(layout.width), should_stop=lambda: True) == 0.0  # stop: no wait
 
 
+@pytest.mark.slow  # a CLI run on its own Ray instance: 26 s on a 2-core machine
 def test_cli_trains_on_a_private_ray_instance(tmp_path):
     """``--backend ray`` without an address starts Ray for the run and shuts it down after."""
     out = tmp_path / "run"
@@ -135,6 +137,7 @@ def test_cli_trains_on_a_private_ray_instance(tmp_path):
     assert int(rows[-1]["interactions"]) == 300
 
 
+@pytest.mark.slow  # 29 s on a 2-core machine; the local backend's interrupt test stays in the default run
 def test_interrupt_stops_the_ray_actors_and_checkpoints(tmp_path):
     """SIGINT to a run on a private Ray instance: checkpoint, status, and no actor left."""
     import json

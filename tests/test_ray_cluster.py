@@ -84,6 +84,7 @@ def _environ(pid: int) -> str:
         return ""
 
 
+@pytest.mark.slow  # three Ray nodes and a run on them: 50-80 s on a 2-core machine
 def test_join_a_cluster_by_address_and_lose_a_node(tmp_path, monkeypatch):
     """Two worker nodes on one machine (Ray's ``Cluster``; the head has no CPU for actors):
     the run joins by address, with authentication off it warns; the node holding the actors
@@ -101,10 +102,13 @@ def test_join_a_cluster_by_address_and_lose_a_node(tmp_path, monkeypatch):
     cluster = Cluster(initialize_head=True, enable_token_auth=False,
                       head_node_args={"num_cpus": 0, "include_dashboard": False})
     run = tmp_path / "run"
+    # enough steps after the loss (~25 s of them) for both replacements to start and step,
+    # also where a new actor takes seconds to import torch (one alone would take them all)
+    total = 3000
     try:
         doomed = cluster.add_node(num_cpus=2)  # both actors go here: the head has no CPU
         cmd = [sys.executable, "-m", "aptrl", "train", "target", "--backend", "ray", "--ray-address",
-               cluster.address, "--workers", "2", "--interactions", "1500", "--step-cost", "0.01",
+               cluster.address, "--workers", "2", "--interactions", str(total), "--step-cost", "0.02",
                "--agent.hidden", "32,32", "--schedule.learning-starts", "100", "--metrics-interval", "0.5",
                "--eval.every", "0", "--eval.episodes", "1", "--progress", "false", "--out", str(run)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -129,7 +133,7 @@ def test_join_a_cluster_by_address_and_lose_a_node(tmp_path, monkeypatch):
         assert "authentication off" in out
         assert json.loads((run / "status.json").read_text())["state"] == "finished"
         _, meta, stored = Checkpointer(run / "checkpoints", 10**6).load()
-        assert meta["interactions"] == 1500 == len(stored)
+        assert meta["interactions"] == total == len(stored)
         assert len(np.unique(stored[["worker_id", "wall_time"]])) == len(stored)  # no duplicates
         for k in range(2):  # both replacements stepped after the loss
             assert np.any((stored["worker_id"] == k) & (stored["wall_time"] > removed_at))

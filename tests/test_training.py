@@ -47,7 +47,9 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("strategy, workers", [("st", 1), ("spt", 2), ("apt", 2)])
+# SPT's run folder in -m slow: its code is ST's lock-step with more workers (the smoke tests
+# and the lock-step test run SPT in the default run)
+@pytest.mark.parametrize("strategy, workers", [("st", 1), pytest.param("spt", 2, marks=pytest.mark.slow), ("apt", 2)])
 def test_strategies_write_a_complete_run_folder(tmp_path, strategy, workers):
     # APT's workers never wait for each other: on a free env the first one up could take all
     # 600 steps while the other still imports torch; 10 ms steps leave room for both
@@ -131,7 +133,7 @@ def test_env_faults_are_survived_and_counted(tmp_path):
     assert np.all(stored["reward"] != 0.0)  # no aborted step (reward 0) was stored
 
 
-@pytest.mark.parametrize("strategy", ["apt", "spt"])
+@pytest.mark.parametrize("strategy", ["apt", pytest.param("spt", marks=pytest.mark.slow)])
 def test_dead_worker_is_replaced(tmp_path, strategy):
     marker = tmp_path / "crashed"
     cfg = config(
@@ -158,7 +160,9 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+# SIGINT (Ctrl-C) in -m slow: it takes the path of SIGTERM, the signal a batch scheduler sends,
+# raised as an exception in the main thread (runner.py)
+@pytest.mark.parametrize("sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM])
 def test_interrupt_checkpoints_and_leaves_no_orphans(tmp_path, sig):
     run = tmp_path / "run"
     cmd = [
@@ -276,7 +280,7 @@ def test_resume_continues_counters_and_logs(tmp_path):
         Trainer(config(tmp_path, out=str(bare), interactions=10), resume=True)
 
 
-@pytest.mark.parametrize("strategy", ["apt", "spt"])
+@pytest.mark.parametrize("strategy", ["apt", pytest.param("spt", marks=pytest.mark.slow)])
 def test_time_limit_stops_a_run_normally(tmp_path, strategy):
     """A wall-clock budget ends training like the interaction budget: final evaluation, finished."""
     import json
