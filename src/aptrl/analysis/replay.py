@@ -13,13 +13,16 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from aptrl.analysis.finray import BASELINE_CASES, comparison_case, pick_episode
 from aptrl.analysis.plotting import pyplot, save_figure
 from aptrl.analysis.runs import Run, load_run
+
+if TYPE_CHECKING:
+    from aptrl.solvers.fsi.simulation import FlowFields
 
 #: the paper's snapshot steps: the 60th, 65th, 70th, 75th and last of 80 control steps
 PAPER_SNAPSHOTS = (60, 65, 70, 75, 80)
@@ -31,7 +34,7 @@ class Replay:
 
     label: str
     config: Any = None  # the solver's FinRayConfig
-    snapshots: dict[int, Any] = field(default_factory=dict)  # control step -> (FlowFields, ray)
+    snapshots: dict[int, tuple[FlowFields, np.ndarray]] = field(default_factory=dict)  # control step -> (flow, ray)
     shapes: dict[int, np.ndarray] = field(default_factory=dict)  # control step -> ray (n, 2)
     thrust: np.ndarray = field(default_factory=lambda: np.zeros(0))
     power: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -156,9 +159,8 @@ def vorticity_figure(replay: Replay, config: Any, out: Path, baseline: Replay | 
     from aptrl.solvers.fsi.plotting import WINDOW, draw_vorticity, vorticity_limit
 
     plt = pyplot()
-    panels = [(f"{replay.label}, control step {i}", *replay.snapshots[i]) for i in sorted(replay.snapshots)]
-    if baseline is not None:
-        panels += [(f"{baseline.label}, control step {i}", *baseline.snapshots[i]) for i in sorted(baseline.snapshots)]
+    panels = [(f"{r.label}, control step {i}", *r.snapshots[i])
+              for r in (replay, baseline) if r is not None for i in sorted(r.snapshots)]
     if not panels:
         raise ValueError("no snapshots to draw")
     limit = max(vorticity_limit(f, config) for _, f, _ in panels)
