@@ -3,7 +3,7 @@ against Stable-Baselines3's SAC, several seeds each, one run after another on th
 
     pip install -e '.[peers,plots]'
     python benchmarks/ks_peers.py [--minutes 12] [--seeds 0,1,2] [--variants st-fp32,st-bf16,apt2-fp32,apt2-bf16,sb3]
-                                  [--eval-seconds 30] [--runs runs/ks_peers] [--reuse]
+                                  [--eval-seconds 30] [--runs runs/ks_peers] [--reuse | --available]
 
 The paper's KS regime (its solver's step cost, simulated: about 35 ms, lognormal sigma 0.5),
 ST, SPT-4 and APT-4 at equal wall time, with the same script:
@@ -47,6 +47,10 @@ everything read back:
 
     python ks_peers.py --seeds 0 --runs results/ks_peers_runs --reuse     # session 1; then 1, 2
     python ks_peers.py --runs results/ks_peers_runs --reuse               # trains nothing left
+    python ks_peers.py --runs results/ks_peers_runs --available           # what is there so far
+
+A variant's means are over the seeds it has; where variants have different seeds, compare
+them by ``ratios_per_seed``.
 
 The run folders' checkpoints are not committed (``.gitignore``). Wall times of different
 sessions may come from different machines: ``ratios_per_seed`` compares only runs of one
@@ -305,6 +309,8 @@ def main() -> None:
     p.add_argument("--sb3-threads", type=int, default=0, help="torch threads of the SB3 process (0: all cores)")
     p.add_argument("--runs", default="runs/ks_peers")
     p.add_argument("--reuse", action="store_true", help="read finished runs instead of training them again")
+    p.add_argument("--available", action="store_true",
+                   help="train nothing: read the finished runs of --seeds x --variants, naming the rest")
     p.add_argument("--name", default="ks_peers", help="results file stem")
     p.add_argument("--one", nargs=2, metavar=("VARIANT", "SEED"), help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -327,6 +333,9 @@ def main() -> None:
             folder = runs / f"{v}-seed{seed}"
             status = folder / "status.json"
             finished = status.exists() and json.loads(status.read_text()).get("state") == "finished"
+            if args.available and not finished:
+                print(f"{v} seed {seed}: no finished run in {folder}, left out", flush=True)
+                continue
             if not (args.reuse and finished):
                 if folder.exists():
                     import shutil
@@ -340,6 +349,8 @@ def main() -> None:
                 else:
                     run_aptrl(v, seed, args.minutes, args.eval_seconds, folder, args.step_cost, args.sigma)
             evals[v, seed] = read_evals(folder)
+    if not evals:
+        p.error(f"no finished run of seeds {args.seeds} x variants {args.variants} in {runs}")
     summary = summarise(evals)
     for (v, seed) in evals:  # where each ran (with --reuse, perhaps another session's machine)
         summary["per_run"][f"{v}/seed{seed}"]["machine"] = run_machine(runs / f"{v}-seed{seed}")
