@@ -336,7 +336,7 @@ def main() -> None:
             if args.available and not finished:
                 print(f"{v} seed {seed}: no finished run in {folder}, left out", flush=True)
                 continue
-            if not (args.reuse and finished):
+            if not ((args.reuse or args.available) and finished):
                 if folder.exists():
                     import shutil
 
