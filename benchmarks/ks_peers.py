@@ -308,9 +308,10 @@ def main() -> None:
     p.add_argument("--sigma", type=float, default=0.0, help="log-space sd of the simulated latency")
     p.add_argument("--sb3-threads", type=int, default=0, help="torch threads of the SB3 process (0: all cores)")
     p.add_argument("--runs", default="runs/ks_peers")
-    p.add_argument("--reuse", action="store_true", help="read finished runs instead of training them again")
-    p.add_argument("--available", action="store_true",
-                   help="train nothing: read the finished runs of --seeds x --variants, naming the rest")
+    read = p.add_mutually_exclusive_group()
+    read.add_argument("--reuse", action="store_true", help="read finished runs instead of training them again")
+    read.add_argument("--available", action="store_true",
+                      help="train nothing: read the finished runs of --seeds x --variants, naming the rest")
     p.add_argument("--name", default="ks_peers", help="results file stem")
     p.add_argument("--one", nargs=2, metavar=("VARIANT", "SEED"), help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -333,10 +334,11 @@ def main() -> None:
             folder = runs / f"{v}-seed{seed}"
             status = folder / "status.json"
             finished = status.exists() and json.loads(status.read_text()).get("state") == "finished"
-            if args.available and not finished:
-                print(f"{v} seed {seed}: no finished run in {folder}, left out", flush=True)
-                continue
-            if not ((args.reuse or args.available) and finished):
+            if args.available:
+                if not finished:
+                    print(f"{v} seed {seed}: no finished run in {folder}, left out", flush=True)
+                    continue
+            elif not (args.reuse and finished):
                 if folder.exists():
                     import shutil
 
