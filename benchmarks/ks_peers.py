@@ -52,6 +52,10 @@ everything read back:
 A variant's means are over the seeds it has; where variants have different seeds, compare
 them by ``ratios_per_seed``.
 
+Each run folder also gets ``host.json``: the machine's CPU time shares (busy, idle, and
+``steal``, the time a shared VM's hypervisor gave other guests) and load while it ran, so
+that a run slowed by its host can be told from one slowed by its method.
+
 The run folders' checkpoints are not committed (``.gitignore``). Wall times of different
 sessions may come from different machines: ``ratios_per_seed`` compares only runs of one
 seed, which ran one after another on one machine.
@@ -72,6 +76,7 @@ from typing import Any
 
 import numpy as np
 
+from aptrl.machine import cpu_shares, cpu_times
 from harness import RESULTS, machine
 
 TARGETS = (-350.0, -300.0, -250.0)
@@ -344,18 +349,25 @@ def main() -> None:
 
                     shutil.rmtree(folder)
                 print(f"{v} seed {seed}: {args.minutes:g} min (load {os.getloadavg()[0]:.2f})", flush=True)
+                times = cpu_times()
                 if v == "sb3":
                     subprocess.run([sys.executable, __file__, "--one", v, str(seed), "--minutes", str(args.minutes),
                                     "--eval-seconds", str(args.eval_seconds), "--runs", str(runs),
                                     "--sb3-threads", str(args.sb3_threads)], check=True)
                 else:
                     run_aptrl(v, seed, args.minutes, args.eval_seconds, folder, args.step_cost, args.sigma)
+                # what the machine did meanwhile: steal (another guest's share of a shared VM)
+                # slows a run as surely as a slower CPU, so it is kept beside the run's times
+                host = {"cpu_shares": cpu_shares(times, cpu_times()), "load_average": os.getloadavg()}
+                (folder / "host.json").write_text(json.dumps(host, indent=2) + "\n")
             evals[v, seed] = read_evals(folder)
     if not evals:
         p.error(f"no finished run of seeds {args.seeds} x variants {args.variants} in {runs}")
     summary = summarise(evals)
     for (v, seed) in evals:  # where each ran (with --reuse, perhaps another session's machine)
         summary["per_run"][f"{v}/seed{seed}"]["machine"] = run_machine(runs / f"{v}-seed{seed}")
+        host = runs / f"{v}-seed{seed}" / "host.json"  # runs made before it was recorded have none
+        summary["per_run"][f"{v}/seed{seed}"]["host"] = json.loads(host.read_text()) if host.exists() else None
     summary["setup"] = {**vars(args), "targets": TARGETS, "machine_before": before, "machine_after": machine()}
     RESULTS.mkdir(parents=True, exist_ok=True)
     with (RESULTS / f"{args.name}.csv").open("w", newline="") as f:

@@ -58,3 +58,37 @@ def cpu_summary() -> str:
     else:
         features = ", ".join(f for f in SPEED_FLAGS if f in flags) or "no AVX-512/AMX"
     return f"{cpu_model()}, {usable_cores()} cores ({features})"
+
+
+#: the columns of the ``cpu`` line of ``/proc/stat``, in jiffies (``man 5 proc``)
+STAT_FIELDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+
+
+def cpu_times(path: str = "/proc/stat") -> dict[str, int] | None:
+    """The machine's CPU time so far by kind (``STAT_FIELDS``, jiffies over every core), or
+    None where ``/proc/stat`` is unreadable (not Linux)."""
+    try:
+        with open(path) as f:
+            first = f.readline().split()
+    except OSError:
+        return None
+    if not first or first[0] != "cpu":
+        return None
+    values = [int(v) for v in first[1 : 1 + len(STAT_FIELDS)]]
+    values += [0] * (len(STAT_FIELDS) - len(values))  # old kernels have no steal column
+    return dict(zip(STAT_FIELDS, values))
+
+
+def cpu_shares(before: dict[str, int] | None, after: dict[str, int] | None) -> dict[str, float] | None:
+    """What the cores did between two :func:`cpu_times` reads, as fractions of all CPU time:
+    ``busy`` (user, nice, system, irq, softirq), ``idle`` (with iowait) and ``steal`` (time
+    the hypervisor gave another guest: on a shared VM, a share that a benchmark lost).
+    None where either read is missing or no time passed."""
+    if before is None or after is None:
+        return None
+    delta = {k: after[k] - before[k] for k in STAT_FIELDS}
+    total = sum(delta.values())
+    if total <= 0:
+        return None
+    busy = sum(delta[k] for k in ("user", "nice", "system", "irq", "softirq"))
+    return {"busy": busy / total, "idle": (delta["idle"] + delta["iowait"]) / total, "steal": delta["steal"] / total}

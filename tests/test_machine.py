@@ -1,0 +1,30 @@
+"""The machine facts quoted beside timings: CPU time shares from /proc/stat, steal included."""
+
+from __future__ import annotations
+
+import pytest
+
+from aptrl.machine import cpu_shares, cpu_times
+
+
+def stat_file(tmp_path, name: str, line: str):
+    path = tmp_path / name
+    path.write_text(f"{line}\ncpu0 1 2 3 4 5 6 7 8 0 0\nintr 12\n")
+    return str(path)
+
+
+def test_shares_of_busy_idle_and_steal_between_two_reads(tmp_path) -> None:
+    before = cpu_times(stat_file(tmp_path, "a", "cpu  100 0 20 300 10 0 5 50 0 0"))
+    after = cpu_times(stat_file(tmp_path, "b", "cpu  160 0 30 330 10 0 5 90 0 0"))
+    assert before == {"user": 100, "nice": 0, "system": 20, "idle": 300, "iowait": 10, "irq": 0,
+                      "softirq": 5, "steal": 50}
+    shares = cpu_shares(before, after)  # 60 + 10 busy, 30 idle, 40 steal of 140
+    assert shares == pytest.approx({"busy": 70 / 140, "idle": 30 / 140, "steal": 40 / 140})
+
+
+def test_no_shares_without_proc_stat_or_elapsed_time(tmp_path) -> None:
+    same = cpu_times(stat_file(tmp_path, "a", "cpu  1 2 3 4"))  # an old kernel: no steal column
+    assert same is not None and same["steal"] == 0
+    assert cpu_times(str(tmp_path / "missing")) is None
+    assert cpu_shares(None, same) is None
+    assert cpu_shares(same, same) is None  # no time passed
