@@ -35,7 +35,7 @@ import torch
 from aptrl.agents import SACConfig, make_agent
 from aptrl.agents.base import Agent
 from aptrl.agents.execution import compile_problem, cpu_bf16_matmul, resolve_precision
-from aptrl.machine import cpu_flags, cpu_model
+from aptrl.machine import cpu_flags, cpu_model, cpu_shares, cpu_times
 from aptrl.replay.buffer import ReplayBuffer, transition_dtype
 from aptrl.replay.prefetch import batch_source
 from harness import RESULTS, machine, write
@@ -182,13 +182,17 @@ def main() -> None:
 
     times: dict[str, list[float]] = {v.name: [] for v in vs}
     loads: list[list[float]] = []
+    shares: list[dict[str, float] | None] = []  # busy / idle / steal of the machine, per round
     order = np.random.default_rng(0)
     for r in range(args.rounds):
         loads.append(list(os.getloadavg()))
+        before = cpu_times()
         for i in order.permutation(len(vs)):  # a fresh order each round: no variant always follows another
             v = vs[i]
             times[v.name].append(time_chunk(agents[v.agent_key()], buffers[v.shape], v, args.updates))
-        print(f"round {r + 1}/{args.rounds}, load {loads[-1][0]:.2f}", flush=True)
+        shares.append(cpu_shares(before, cpu_times()))
+        steal = f", steal {shares[-1]['steal']:.0%}" if shares[-1] else ""
+        print(f"round {r + 1}/{args.rounds}, load {loads[-1][0]:.2f}{steal}", flush=True)
     loads.append(list(os.getloadavg()))
 
     rows = []
@@ -228,6 +232,8 @@ def main() -> None:
         "machine": {**machine(), "cpu": cpu_info(), "cuda_device": _cuda_name()},
         "setup": {**vars(args), "batch": BATCH, "hidden": list(HIDDEN), "shapes": SHAPES},
         "load_average_per_round": loads,
+        # steal: CPU time a shared VM's hypervisor gave other guests, lost to every variant of the round
+        "cpu_shares_per_round": shares,
         "build_and_compile_seconds": compile_s,
         "target": "updates/s on 2 CPU cores >= 2.5x the baseline (fp32, per-tensor Adam, 1 thread)",
         "best": best,
