@@ -26,6 +26,9 @@ aptrl evaluates in its own process while training goes on; SB3 evaluates inside 
 training loop, so its clock is stopped while it evaluates (SB3 is not charged for the
 evaluations). An evaluation's time is the training wall time of the weights it tests.
 
+bf16 against fp32 (``precision`` in the JSON): test return against updates, seed by seed,
+and whether the bf16 mean stays within seed noise of the fp32 mean (:func:`precision_check`).
+
 Time to target: the first evaluation at or above -350, -300 and -250. The mean over seeds
 is given only where every seed reached the target within the budget (else null, with the
 count of seeds that did and the mean of those), and a ratio only where both sides have a
@@ -247,7 +250,47 @@ def summarise(evals: dict[tuple[str, int], list[dict[str, float]]]) -> dict[str,
                       "updates_mean": per_run[f"{v}/seed{s}"]["updates"]}
                   for v in variants if f"{v}/seed{s}" in per_run}
         per_seed[f"seed{s}"] = ratios_of(values)
-    return {"per_run": per_run, "variants": means, "ratios": ratios_of(means), "ratios_per_seed": per_seed}
+    return {"per_run": per_run, "variants": means, "ratios": ratios_of(means), "ratios_per_seed": per_seed,
+            "precision": precision_check(evals)}
+
+
+def precision_check(evals: dict[tuple[str, int], list[dict[str, float]]], points: int = 10) -> dict[str, Any]:
+    """bf16 against fp32 of the same strategy, seed by seed: test return against *updates*,
+    so that what is compared is the arithmetic, not bf16's speed (at equal wall time bf16
+    makes more updates; that gain is in the times to target).
+
+    On ``points`` update counts evenly spaced up to the fewest updates any run of the pair
+    reached, each precision's mean and seed sd (the runs' eval curves interpolated). "Within
+    seed noise" (the issue's condition for ``auto`` to pick bf16): with at least 3 seeds, the
+    two means differ by no more than the larger of the two seed sds at every point.
+    """
+    out: dict[str, Any] = {}
+    for v in sorted({v for v, _ in evals if v.endswith("-bf16")}):
+        ref = v.removesuffix("-bf16") + "-fp32"
+        seeds = sorted(s for vv, s in evals if vv == v and (ref, s) in evals)
+        if not seeds:
+            continue
+        top = min(evals[x, s][-1]["updates"] for x in (v, ref) for s in seeds)
+        grid = np.linspace(top / points, top, points)
+
+        fp32, bf16 = (np.array([np.interp(grid, [r["updates"] for r in evals[x, s]],
+                                          [r["test_return"] for r in evals[x, s]]) for s in seeds])
+                      for x in (ref, v))
+        diff = bf16.mean(axis=0) - fp32.mean(axis=0)
+        if len(seeds) > 1:
+            noise = np.maximum(fp32.std(axis=0, ddof=1), bf16.std(axis=0, ddof=1))
+        else:
+            noise = np.full(points, math.nan)
+        out[f"{v} vs {ref}"] = {
+            "seeds": seeds, "updates": grid.tolist(),
+            "fp32_mean": fp32.mean(axis=0).tolist(), "bf16_mean": bf16.mean(axis=0).tolist(),
+            "fp32_sd": fp32.std(axis=0, ddof=1).tolist() if len(seeds) > 1 else None,
+            "bf16_sd": bf16.std(axis=0, ddof=1).tolist() if len(seeds) > 1 else None,
+            "bf16_minus_fp32": diff.tolist(),
+            "points_outside_seed_noise": int(np.sum(np.abs(diff) > noise)) if len(seeds) > 1 else None,
+            "within_seed_noise": bool(np.all(np.abs(diff) <= noise)) if len(seeds) >= 3 else None,
+        }
+    return out
 
 
 def ratios_of(values: dict[str, dict[str, Any]]) -> dict[str, float]:
@@ -380,7 +423,9 @@ def main() -> None:
     cost = f", step cost {args.step_cost:g} s (sigma {args.sigma:g})" if args.step_cost else ""
     plot(evals, RESULTS / f"{args.name}.png", f"KS-v0, {args.minutes:g} min per run{cost}; {before['cpu']}")
     print(json.dumps(no_nan({"variants": summary["variants"], "ratios": summary["ratios"],
-                             "ratios_per_seed": summary["ratios_per_seed"]}), indent=2))
+                             "ratios_per_seed": summary["ratios_per_seed"],
+                             "bf16 within seed noise": {k: c["within_seed_noise"]
+                                                        for k, c in summary["precision"].items()}}), indent=2))
 
 
 if __name__ == "__main__":
