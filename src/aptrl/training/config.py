@@ -226,8 +226,10 @@ class TrainConfig:
     restart_window: float = 600.0
     """Seconds over which ``max_restarts`` counts a worker's deaths."""
     learner_threads: int = 0
-    """Torch threads of the learner process (0 = the cores left after workers and evaluator, at least 1);
-    workers always use one thread."""
+    """Torch threads of the learner process; workers always use one thread. 0 (default): the
+    usable cores that the stepping workers and a running evaluation leave, at least 1, followed
+    while training runs (APT workers paused by the rate limiter and ST/SPT workers waiting for
+    their next step do not count)."""
     ring_capacity: int = 4096
     """Transitions each worker's shared-memory ring holds before the worker must wait for a drain."""
     backend: str = "local"

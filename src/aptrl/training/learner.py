@@ -394,22 +394,21 @@ def make_limiter(cfg: TrainConfig, cpu_learner: bool) -> UTDLimiter:
     return RateLimiter(sched.utd_pieces, lower, sched.learning_starts, slack=sched.update_chunk)
 
 
-def paused_threads(requested: int) -> int:
-    """Torch threads for the learner while every worker is paused: the cores the workers
-    leave, less one for the evaluator (:func:`learner_threads` with no worker running), or
-    as requested. Not every core: with every core given to it, a 2-thread learner (KS,
-    2 x 512 SAC, 2 cores) fell from ~45 to ~6 updates/s once another job took one core,
-    the collapse of threads that wait for each other on an oversubscribed machine; the
-    evaluator is such a process whenever it runs."""
-    return learner_threads(requested, 0)
+def learner_threads(requested: int, running_workers: int, evaluating: bool = True) -> int:
+    """Torch threads for the learner: as requested, or (0) the usable cores the other
+    processes leave it, at least one: less one per worker that is stepping, and less one for
+    the evaluator while it evaluates.
 
-
-def learner_threads(requested: int, n_workers: int) -> int:
-    """Torch threads for the learner: as requested, or (0) the cores left after the workers
-    and the evaluator, at least one — more threads than free cores slow every update down."""
-    import os
+    Never more threads than free cores: with every core given to it, a 2-thread learner (KS,
+    2 x 512 SAC, 2 cores) fell from ~45 to ~6 updates/s once another process took one core,
+    the collapse of threads that wait for each other at every parallel region of an update
+    on an oversubscribed machine. So the count follows the other processes: a paused APT
+    worker, or an ST/SPT worker waiting for its next permit while the learner updates, does
+    not count; the evaluator counts from the request the runner sends it to the result it
+    gets back (:meth:`Runner.fit_threads`)."""
+    from aptrl.machine import usable_cores
 
     if requested > 0:
         return requested
-    return max(1, (os.cpu_count() or 1) - n_workers - 1)
+    return max(1, usable_cores() - running_workers - int(evaluating))
 

@@ -32,7 +32,7 @@ from aptrl.training.backends import LocalBackend
 from aptrl.training.checkpointer import Checkpointer
 from aptrl.training.config import TrainConfig
 from aptrl.training.evaluator import EvalRequest, EvalSetup, Evaluator
-from aptrl.training.learner import Learner, learner_threads, paused_threads
+from aptrl.training.learner import Learner, learner_threads
 from aptrl.training.limiter import RateLimiter
 from aptrl.training.rundir import RunDir
 from aptrl.training.telemetry import Telemetry
@@ -208,6 +208,7 @@ class Runner:
             # one evaluation per due time; times missed while it was busy are not made up
             self._next_eval_time = (self.telemetry.now() // seconds + 1) * seconds
         self.record_evals(self.evaluator.poll())
+        self.fit_threads()  # the evaluator may have started or finished
         if self.evaluator.restarts > evaluator_restarts:
             self.state.evaluator_restarts += self.evaluator.restarts - evaluator_restarts
             log(f"the evaluator process died (exit code {self.evaluator.last_exit}) and was restarted "
@@ -230,6 +231,17 @@ class Runner:
                         self._keep.pop(0)
                     log(f"kept checkpoint {path.name} at {self.learner.interactions} interactions "
                         f"({self.learner.updates} updates): a fork point (aptrl fork --state {path.name})")
+
+    def running_workers(self) -> int:
+        """Workers that take a core while the learner updates (every one, unless the
+        strategy knows better)."""
+        return self.n_workers
+
+    def fit_threads(self) -> None:
+        """Give the learner the cores the workers and the evaluator leave it now
+        (:func:`learner_threads`; a no-op when the count is unchanged)."""
+        evaluating = self.evaluator.busy if hasattr(self, "evaluator") else True
+        self.learner.agent.set_threads(learner_threads(self.cfg.learner_threads, self.running_workers(), evaluating))
 
     def write_metrics(self) -> None:
         self.telemetry.write_metrics(
@@ -428,20 +440,26 @@ class AptRunner(Runner):
         if paused != self._workers_paused:
             self.set_paused(paused)
 
+    def running_workers(self) -> int:
+        return 0 if getattr(self, "_workers_paused", False) else self.n_workers
+
     def set_paused(self, paused: bool) -> None:
+        # threads = the cores the stepping workers leave; more than free cores slows every update
         self._workers_paused = paused
-        requested = self.cfg.learner_threads
-        # threads = the cores the running workers leave; more than free cores slows every update
-        threads = paused_threads(requested) if paused else learner_threads(requested, self.n_workers)
         if not paused:
-            self.learner.agent.set_threads(threads)  # fewer threads before the workers take the cores
+            self.fit_threads()  # fewer threads before the workers take the cores
         self.backend.pause_workers(paused)
         if paused:
-            self.learner.agent.set_threads(threads)
+            self.fit_threads()
 
 
 class LockstepRunner(Runner):
     """ST (paper Algorithm 1) and its synchronous parallel version SPT."""
+
+    def running_workers(self) -> int:
+        # the learner updates only once every released step is in: the workers wait for
+        # their next permit meanwhile, so the learner may take their cores
+        return 0
 
     def loop(self) -> None:
         learner, backend = self.learner, self.backend
