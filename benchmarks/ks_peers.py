@@ -277,17 +277,15 @@ def precision_check(evals: dict[tuple[str, int], list[dict[str, float]]], points
                                           [r["test_return"] for r in evals[x, s]]) for s in seeds])
                       for x in (ref, v))
         diff = bf16.mean(axis=0) - fp32.mean(axis=0)
-        if len(seeds) > 1:
-            noise = np.maximum(fp32.std(axis=0, ddof=1), bf16.std(axis=0, ddof=1))
-        else:
-            noise = np.full(points, math.nan)
+        sd = (fp32.std(axis=0, ddof=1), bf16.std(axis=0, ddof=1)) if len(seeds) > 1 else None
+        noise = np.maximum(*sd) if sd else np.full(points, math.nan)
         out[f"{v} vs {ref}"] = {
             "seeds": seeds, "updates": grid.tolist(),
             "fp32_mean": fp32.mean(axis=0).tolist(), "bf16_mean": bf16.mean(axis=0).tolist(),
-            "fp32_sd": fp32.std(axis=0, ddof=1).tolist() if len(seeds) > 1 else None,
-            "bf16_sd": bf16.std(axis=0, ddof=1).tolist() if len(seeds) > 1 else None,
+            "fp32_sd": sd[0].tolist() if sd else None,
+            "bf16_sd": sd[1].tolist() if sd else None,
             "bf16_minus_fp32": diff.tolist(),
-            "points_outside_seed_noise": int(np.sum(np.abs(diff) > noise)) if len(seeds) > 1 else None,
+            "points_outside_seed_noise": int(np.sum(np.abs(diff) > noise)) if sd else None,
             "within_seed_noise": bool(np.all(np.abs(diff) <= noise)) if len(seeds) >= 3 else None,
         }
     return out

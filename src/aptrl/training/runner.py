@@ -240,8 +240,8 @@ class Runner:
     def fit_threads(self) -> None:
         """Give the learner the cores the workers and the evaluator leave it now
         (:func:`learner_threads`; a no-op when the count is unchanged)."""
-        evaluating = self.evaluator.busy if hasattr(self, "evaluator") else True
-        self.learner.agent.set_threads(learner_threads(self.cfg.learner_threads, self.running_workers(), evaluating))
+        threads = learner_threads(self.cfg.learner_threads, self.running_workers(), self.evaluator.busy)
+        self.learner.agent.set_threads(threads)
 
     def write_metrics(self) -> None:
         self.telemetry.write_metrics(
@@ -403,11 +403,12 @@ class AptRunner(Runner):
     ``schedule.min_utd``), they pause between steps while the learner is behind the band,
     and the learner takes the cores they leave (``agent.set_threads``)."""
 
+    _workers_paused = False  # by the two-sided rate limiter (:meth:`set_paused`)
+
     def loop(self) -> None:
         learner, backend = self.learner, self.backend
         chunk = self.cfg.schedule.update_chunk
         pacing = learner.paces_workers and backend.supports_pause
-        self._workers_paused = False
         if pacing:
             assert isinstance(learner.limiter, RateLimiter)
             self.telemetry.log(
@@ -441,7 +442,7 @@ class AptRunner(Runner):
             self.set_paused(paused)
 
     def running_workers(self) -> int:
-        return 0 if getattr(self, "_workers_paused", False) else self.n_workers
+        return 0 if self._workers_paused else self.n_workers
 
     def set_paused(self, paused: bool) -> None:
         # threads = the cores the stepping workers leave; more than free cores slows every update
