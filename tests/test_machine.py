@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from aptrl import machine
 from aptrl.machine import cpu_shares, cpu_times
 
 
@@ -28,3 +29,10 @@ def test_no_shares_without_proc_stat_or_elapsed_time(tmp_path) -> None:
     assert cpu_times(str(tmp_path / "missing")) is None
     assert cpu_shares(None, same) is None
     assert cpu_shares(same, same) is None  # no time passed
+
+
+def test_boot_id_reads_the_kernel_file_and_gives_none_without_one(tmp_path):
+    f = tmp_path / "boot_id"
+    f.write_text("3f1c9a2e-0000-4000-8000-000000000001\n")
+    assert machine.boot_id(str(f)) == "3f1c9a2e-0000-4000-8000-000000000001"
+    assert machine.boot_id(str(tmp_path / "absent")) is None

@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 import torch
 
+from aptrl.analysis.status import run_status
+from aptrl.machine import boot_id
 from aptrl.processes import alive
 from aptrl.training.checkpointer import Checkpointer, CheckpointError
 from aptrl.training.trainer import check_compatible, with_defaults
@@ -80,6 +82,8 @@ def test_sigkill_at_three_moments_then_resume(tmp_path):
     _wait_for(lambda: (run / "workers.json").exists(), 120, p)
     _sigkill_and_check_no_orphans(p, run)
     assert _newest(run) is None
+    if boot_id():  # `aptrl status` tells the killed run from a live one by its learner's pid
+        assert run_status(run).state == "lost"
 
     # 2) the same command again starts it cleanly; killed inside its second checkpoint, after
     #    the buffer segment was written and before the state that lists it
@@ -105,8 +109,13 @@ def test_sigkill_at_three_moments_then_resume(tmp_path):
         return got is not None and got[1]["interactions"] >= counters[-1][0] + 300
 
     _wait_for(progressed, 180, p)
+    live = run_status(run)
+    assert live.state == "running" and live.alive is (True if boot_id() else None)
+    assert live.budget == 5000 and live.interactions >= counters[-1][0] + 300
     time.sleep(0.7)
     _sigkill_and_check_no_orphans(p, run)
+    if boot_id():
+        assert run_status(run).state == "lost"
     state, meta, records = _newest(run)
     counters.append((meta["interactions"], meta["updates"]))
     flushed.append(_keys(records))
@@ -117,6 +126,7 @@ def test_sigkill_at_three_moments_then_resume(tmp_path):
     assert p.returncode == 0, out
     assert "resuming from state-" in out and "logs cut back to it" in out
     assert json.loads((run / "status.json").read_text())["state"] == "finished"
+    assert (run_status(run).state, run_status(run).interactions) == ("finished", 5000)
     state, meta, records = _newest(run)
     counters.append((meta["interactions"], meta["updates"]))
     assert meta["interactions"] == 5000 == len(records)

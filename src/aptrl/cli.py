@@ -305,6 +305,30 @@ def cmd_paper(argv: list[str]) -> int:
     return 0
 
 
+def cmd_status(argv: list[str]) -> int:
+    import json
+
+    from aptrl.analysis.status import format_status, run_status
+
+    p = argparse.ArgumentParser(
+        prog="aptrl status",
+        description="Where runs stand, from their folders alone (safe while they run): state, interactions against "
+        "the budget, the current rate and the time left at it, the last test returns, the newest checkpoint and "
+        "any faults. A run whose status.json says running but whose learner is gone (killed) is reported as lost.",
+    )
+    p.add_argument("runs", nargs="+", help="run folders")
+    p.add_argument("--evals", type=int, default=3, help="last evaluations to show (default 3)")
+    p.add_argument("--json", action="store_true", help="print one JSON object per run instead")
+    args = p.parse_args(argv)
+    for run in args.runs:
+        s = run_status(run)
+        if args.json:
+            print(json.dumps(s.as_dict()))
+        else:
+            print(format_status(s, last_evals=args.evals), end="")
+    return 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent (ST, SPT or APT) on an environment"),
     "resume": (cmd_resume, "continue an interrupted run from its checkpoint"),
@@ -314,6 +338,7 @@ COMMANDS = {
     "report": (cmd_report, "figures and an HTML page from run folders"),
     "replay": (cmd_replay, "re-run a fin-ray test episode: vorticity and ray shapes"),
     "paper": (cmd_paper, "the paper's fin-ray claims side by side with run folders"),
+    "status": (cmd_status, "where runs stand: progress, rate, time left, last test return, faults"),
 }
 
 

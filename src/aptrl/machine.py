@@ -92,3 +92,13 @@ def cpu_shares(before: dict[str, int] | None, after: dict[str, int] | None) -> d
         return None
     busy = sum(delta[k] for k in ("user", "nice", "system", "irq", "softirq"))
     return {"busy": busy / total, "idle": (delta["idle"] + delta["iowait"]) / total, "steal": delta["steal"] / total}
+
+
+def boot_id(path: str = "/proc/sys/kernel/random/boot_id") -> str | None:
+    """This kernel's boot id (Linux; None elsewhere): a process id recorded in a run folder
+    means that process only on the boot that recorded it."""
+    try:
+        return Path(path).read_text().strip() or None
+    except OSError:
+        return None
+

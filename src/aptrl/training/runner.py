@@ -28,6 +28,7 @@ import torch
 
 from aptrl.envs.rewards import NEVER
 from aptrl.envs.spec import EnvSpec
+from aptrl.machine import boot_id
 from aptrl.training.backends import LocalBackend
 from aptrl.training.checkpointer import Checkpointer
 from aptrl.training.config import TrainConfig
@@ -346,7 +347,10 @@ class Runner:
         interrupted = False
         old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
         telemetry.start_clock(self.state.wall_time, learner.interactions, learner.updates)
-        self.run_dir.status("running")
+        # who runs it and to what end, for `aptrl status` (a SIGKILL leaves "running" here; the
+        # pid on this boot tells a dead run from a live one)
+        self.run_dir.status("running", pid=os.getpid(), boot_id=boot_id(), budget=cfg.interactions,
+                            time_limit=cfg.time_limit or None)
         self.write_reward_schedule()  # as of the checkpoint, on a resume
         try:
             signal.signal(signal.SIGTERM, _raise_terminate)
