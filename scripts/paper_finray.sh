@@ -11,6 +11,7 @@
 # throughout), dinkel (gs:0,dinkelbach:30000: r_GS, then r_GS with its efficiency target moved
 # to the last test efficiency; ours, not the paper's). Default: the six runs of the two tasks,
 # then the five alternatives.
+# Watch it with `aptrl status "$RUNS"/p13-*` (progress, rate, time left, last test returns).
 # To stop cleanly: touch "$RUNS/STOP", then kill -INT the running `aptrl train`/`aptrl resume`
 # (it writes a checkpoint and marks the run interrupted); the script then stops too.
 #
