@@ -101,4 +101,3 @@ def boot_id(path: str = "/proc/sys/kernel/random/boot_id") -> str | None:
         return Path(path).read_text().strip() or None
     except OSError:
         return None
-

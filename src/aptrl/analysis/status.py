@@ -4,7 +4,7 @@ A fin-ray run at the paper's budget takes hours in the background, so its operat
 from the run folder alone and without disturbing the run: its state, how far it is, how fast
 it goes now, when it will end, its last test return, and whether anything went wrong. This
 module reads the files a run writes (``config.json``, ``status.json``, ``metrics.csv``,
-``eval.csv``, ``workers.json``, ``checkpoints/*/meta.json``) and nothing else.
+``eval.csv``, ``checkpoints/*/meta.json``) and nothing else.
 
 A run killed without warning (SIGKILL, a lost machine) cannot update its ``status.json``,
 which then still says ``running``. Its learner's process id and the kernel's boot id are in
@@ -88,17 +88,18 @@ def _rate(metrics: dict[str, np.ndarray], key: str, window: float) -> float | No
     return float((x[-1] - x[first]) / dt) if dt > 0 else None
 
 
-def _newest_checkpoint(path: Path) -> dict[str, Any] | None:
-    best = None
-    for d in sorted((path / "checkpoints").glob("state-[0-9]*")):
+def _newest_checkpoint(path: Path, now: float) -> dict[str, Any] | None:
+    """The newest state whose ``meta.json`` reads (the naming of ``Checkpointer.states``,
+    which is not constructed here: it would tidy the folder of a live run)."""
+    for d in sorted((path / "checkpoints").glob("state-[0-9]*"), reverse=True):
         meta = d / "meta.json"
         try:
             m = json.loads(meta.read_text())
         except (OSError, ValueError):
             continue  # half-written: resume skips it too
-        best = {"name": d.name, "interactions": int(m.get("interactions", 0)),
-                "wall_time": float(m.get("wall_time", 0.0)), "age_s": time.time() - meta.stat().st_mtime}
-    return best
+        return {"name": d.name, "interactions": int(m.get("interactions", 0)),
+                "wall_time": float(m.get("wall_time", 0.0)), "age_s": now - meta.stat().st_mtime}
+    return None
 
 
 def run_status(path: str | Path, now: float | None = None) -> RunStatus:
@@ -111,11 +112,11 @@ def run_status(path: str | Path, now: float | None = None) -> RunStatus:
     state = str(st.get("state", "not started"))
     m = run.metrics
 
-    interactions = int(st.get("interactions", _last(m, "interactions", 0)) if state != "running"
-                       else _last(m, "interactions", 0))
-    updates = int(st.get("updates", _last(m, "updates", 0)) if state != "running" else _last(m, "updates", 0))
-    wall = float(st.get("wall_time", _last(m, "wall_time", 0.0)) if state != "running"
-                 else _last(m, "wall_time", 0.0))
+    # a run that ended wrote its final counters to status.json; a running one has only its metrics
+    final = st if state != "running" else {}
+    interactions = int(final.get("interactions", _last(m, "interactions", 0)))
+    updates = int(final.get("updates", _last(m, "updates", 0)))
+    wall = float(final.get("wall_time", _last(m, "wall_time", 0.0)))
     budget = st.get("budget", cfg.get("interactions"))
     budget = int(budget) if budget else None
     limit = st.get("time_limit", cfg.get("time_limit"))
@@ -173,7 +174,7 @@ def run_status(path: str | Path, now: float | None = None) -> RunStatus:
         reward=str(cfg.get("reward") or "the env's own"), seed=int(seed) if seed is not None else None,
         interactions=interactions, budget=budget, time_limit=limit, updates=updates, wall_time=wall,
         rate=rate, update_rate=upd_rate, eta_s=eta, last_row_age_s=age, alive=alive, evaluations=evals,
-        checkpoint=_newest_checkpoint(path), faults=faults, error=st.get("error"), note=note,
+        checkpoint=_newest_checkpoint(path, now), faults=faults, error=st.get("error"), note=note,
     )
 
 
