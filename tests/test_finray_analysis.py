@@ -339,3 +339,17 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     with pytest.raises(ValueError, match="no complete test evaluation"):
         outcome(load_run(bare))
     assert main(["paper", str(bare), "--baseline", str(baseline_dir)]) == 2
+
+
+def test_paper_table_names_each_seeds_machine_when_they_differ():
+    """Seeds run on different CPUs get their own wall time and machine in the table; seeds on
+    one CPU share the mean time ("each"); a run that recorded no CPU says so."""
+    from aptrl.analysis.paper import _where
+
+    one = {"per_run": [{"seed": 0, "wall_time": 7200.0, "cpu": "AMD EPYC"},
+                       {"seed": 1, "wall_time": 8000.0, "cpu": "AMD EPYC"}]}
+    assert _where(one) == "2.1 h each, AMD EPYC"
+    assert _where({"per_run": one["per_run"][:1]}) == "2.0 h, AMD EPYC"
+    two = {"per_run": [{"seed": 0, "wall_time": 7200.0, "cpu": "host vm, CPU not recorded"},
+                       {"seed": 1, "wall_time": float("nan"), "cpu": "AMD EPYC"}]}
+    assert _where(two) == "seed 0: 2.0 h, host vm, CPU not recorded; seed 1: ?, AMD EPYC"

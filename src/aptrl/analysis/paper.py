@@ -197,7 +197,7 @@ def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str,
                 {"seed": o.seed, "run": str(o.run.path), "starts": o.starts, "evaluations": o.used,
                  "thrust": [float(x) for x in o.thrust[-o.last:].mean(axis=0)],
                  "efficiency": [float(x) for x in o.efficiency[-o.last:].mean(axis=0)],
-                 "interactions": o.final_interactions, "wall_time": o.wall_time,
+                 "interactions": o.final_interactions, "wall_time": o.wall_time, "cpu": _cpu(o.run),
                  "dropped_evaluations": o.dropped}
                 for o in group
             ],
@@ -221,9 +221,19 @@ def _pm(s: dict[str, float], fmt: str, scale: float = 1.0) -> str:
     return text + f" (n={s['n']})"
 
 
-def _hours(seconds: Sequence[float]) -> str:
-    ok = [s for s in seconds if math.isfinite(s)]
-    return f"{np.mean(ok) / 3600:.1f} h each" if ok else "?"
+def _hours(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if math.isfinite(seconds) else "?"
+
+
+def _where(row: dict[str, Any]) -> str:
+    """Wall time and machine of a task's runs: once for all when they ran on one CPU (the
+    mean time), else per seed, since runs on different machines differ in speed."""
+    runs = row["per_run"]
+    if len({pr["cpu"] for pr in runs}) == 1:
+        ok = [pr["wall_time"] for pr in runs if math.isfinite(pr["wall_time"])]
+        each = _hours(float(np.mean(ok))) if ok else "?"
+        return f"{each}{' each' if len(runs) > 1 else ''}, {runs[0]['cpu']}"
+    return "; ".join(f"seed {pr['seed']}: {_hours(pr['wall_time'])}, {pr['cpu']}" for pr in runs)
 
 
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
@@ -233,7 +243,7 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     lines = [head]
     for r in rows:
         inter = sorted(set(r["interactions"]))
-        where = f"{_hours(r['wall_time'])}, {'; '.join(r['cpu'])}"
+        where = _where(r)
         if r["task"] == "thrust":
             p = r["paper"]
             lines.append(
