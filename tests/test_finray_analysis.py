@@ -329,6 +329,19 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     assert figure is not None and figure.stat().st_size > 10_000
     assert main(["paper", str(finray_run), "--baseline", str(baseline_dir)]) == 0
 
+    # an alternative reward schedule gets its own row and panel, after the paper's GSLF, whose
+    # seeds it never joins; the paper's columns stay empty for it
+    alt = tmp_path / "effinc"
+    shutil.copytree(finray_run, alt)
+    meta["config"]["reward"] = "efficiency_increment"
+    (alt / "config.json").write_text(json.dumps(meta))
+    text, rows, figure = paper_table([alt, finray_run, thrust_run], baseline_dir, last=3, out=tmp_path / "alt")
+    assert [(r["task"], r["variant"], len(r["runs"])) for r in rows] == [
+        ("thrust", "thrust", 1), ("efficiency", "gslf", 1), ("efficiency", "efficiency_increment", 1)]
+    assert rows[2]["paper"] is None and rows[2]["rest"]["mean"] == pytest.approx(eff_row["rest"]["mean"])
+    assert "| max efficiency, reward efficiency_increment: efficiency | - | - |" in text
+    assert "| efficiency, efficiency_increment | " in text and figure is not None
+
     # fewer complete evaluations than asked for: the mean is over those there are
     assert outcome(load_run(finray_run), last=100).used == outcome(load_run(finray_run), last=100).interactions
     # a folder of another env, or with no complete evaluation, is refused by name

@@ -95,6 +95,13 @@ class Outcome:
         return int(self.run.config.get("seed", 0))
 
     @property
+    def variant(self) -> str:
+        """The reward schedule the run trained with (``thrust``, ``gslf``, or an alternative
+        such as ``efficiency_increment`` or ``gs:0,lf:plateau``): seeds are pooled only
+        within one, so an alternative never enters the paper's GSLF row."""
+        return str(self.run.config.get("reward") or self.run.config.get("env_kwargs", {}).get("reward", "thrust"))
+
+    @property
     def wall_time(self) -> float:
         return float(self.run.status.get("wall_time", math.nan))
 
@@ -163,15 +170,33 @@ def _spread(values: Sequence[float]) -> dict[str, float]:
             "min": float(v.min()), "max": float(v.max()), "n": int(v.size)}
 
 
+#: the reward schedules the paper ran, one per task; the others are our alternatives
+PAPER_VARIANTS = ("thrust", "gslf")
+
+
+def groups(outcomes: Sequence[Outcome]) -> list[tuple[str, str, list[Outcome]]]:
+    """``(task, variant, outcomes)`` per task and reward schedule: thrust first, then the
+    paper's GSLF, then the alternatives by name."""
+    keys = sorted({(o.task, o.variant) for o in outcomes},
+                  key=lambda k: (k[0] != "thrust", k[1] not in PAPER_VARIANTS, k[1]))
+    return [(task, variant, [o for o in outcomes if (o.task, o.variant) == (task, variant)])
+            for task, variant in keys]
+
+
+def variant_label(task: str, variant: str) -> str:
+    """How a table row or a panel names a task and its reward schedule."""
+    if task == "thrust":
+        return "max thrust" if variant == "thrust" else f"max thrust, reward {variant}"
+    return "max efficiency (GSLF)" if variant == "gslf" else f"max efficiency, reward {variant}"
+
+
 def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str, Any]]:
-    """One row per task: the seeds' means and spreads against the best sinusoid, unactuated
-    ray and the paper. Thrust rows compare total thrust (gain over the best-thrust sinusoid),
-    efficiency rows the efficiency (against the most efficient one)."""
+    """One row per task and reward schedule (:func:`groups`): the seeds' means and spreads
+    against the best sinusoid, unactuated ray and, for the paper's own schedules, the paper.
+    Thrust rows compare total thrust (gain over the best-thrust sinusoid), efficiency rows
+    the efficiency (against the most efficient one)."""
     rows = []
-    for task in ("thrust", "efficiency"):
-        group = [o for o in outcomes if o.task == task]
-        if not group:
-            continue
+    for task, variant, group in groups(outcomes):
         for o in group:
             check_baseline(o.run, baseline)
         best, still = baseline.cases[task], baseline.cases["unactuated"]
@@ -181,6 +206,7 @@ def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str,
         every = _spread([o.mean(quantity, None) for o in group])
         row: dict[str, Any] = {
             "task": task,
+            "variant": variant,
             "runs": [str(o.run.path) for o in group],
             "seeds": [o.seed for o in group],
             "rest": rest,
@@ -192,7 +218,7 @@ def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str,
             "interactions": [o.final_interactions for o in group],
             "wall_time": [o.wall_time for o in group],
             "cpu": sorted({_cpu(o.run) for o in group}),
-            "paper": PAPER[task],
+            "paper": PAPER[task] if variant in PAPER_VARIANTS else None,
             "per_run": [
                 {"seed": o.seed, "run": str(o.run.path), "starts": o.starts, "evaluations": o.used,
                  "thrust": [float(x) for x in o.thrust[-o.last:].mean(axis=0)],
@@ -208,6 +234,8 @@ def task_rows(outcomes: Sequence[Outcome], baseline: Baseline) -> list[dict[str,
             row["paper_gain"] = PAPER["thrust"]["rl"] / PAPER["thrust"]["sinusoid"] - 1
         else:
             row["thrust_at_efficiency"] = _spread([o.mean("thrust") for o in group])
+            row["sinusoid_thrust"] = float(best["total_thrust"])
+            row["unactuated_thrust"] = float(still["total_thrust"])
         rows.append(row)
     return rows
 
@@ -244,21 +272,25 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     for r in rows:
         inter = sorted(set(r["interactions"]))
         where = _where(r)
+        p = r["paper"]
+        name = variant_label(r["task"], r["variant"])
         if r["task"] == "thrust":
-            p = r["paper"]
+            paper = (f"{p['rl']:.4g} N s (+{r['paper_gain'] * 100:.1f} %) | {p['sinusoid']:.4g} N s" if p
+                     else "- | -")
             lines.append(
-                f"| max thrust: total thrust | {p['rl']:.4g} N s (+{r['paper_gain'] * 100:.1f} %) "
-                f"| {p['sinusoid']:.4g} N s "
+                f"| {name}: total thrust | {paper} "
                 f"| sum C_T {_pm(r['rest'], '.1f')}; gain {_pm(r['gain'], '+.1f', 100)} % "
                 f"| sum C_T {r['sinusoid']:.1f} | {r['unactuated']:.1f} | {', '.join(map(str, inter))} | {where} |")
             lines.append(
-                f"| max thrust: efficiency at that thrust | - | - | {_pm(r['efficiency_at_thrust'], '.1f', 100)} % "
+                f"| {name}: efficiency at that thrust | - | - | {_pm(r['efficiency_at_thrust'], '.1f', 100)} % "
                 f"| {r['sinusoid_efficiency'] * 100:.1f} % | - | | |")
         else:
-            p = r["paper"]
+            paper = f"{p['rl'] * 100:.2f} % | {p['sinusoid'] * 100:.2f} %" if p else "- | -"
             lines.append(
-                f"| max efficiency (GSLF): efficiency | {p['rl'] * 100:.2f} % | {p['sinusoid'] * 100:.2f} % "
-                f"| {_pm(r['rest'], '.1f', 100)} % | {r['sinusoid'] * 100:.1f} % | {r['unactuated'] * 100:.1f} % "
+                f"| {name}: efficiency | {paper} "
+                f"| {_pm(r['rest'], '.1f', 100)} %; at sum C_T {_pm(r['thrust_at_efficiency'], '.1f')} "
+                f"| {r['sinusoid'] * 100:.1f} % at sum C_T {r['sinusoid_thrust']:.1f} "
+                f"| {r['unactuated'] * 100:.1f} % at sum C_T {r['unactuated_thrust']:.1f} "
                 f"| {', '.join(map(str, inter))} | {where} |")
     lines.append("")
     lines.append("| task | seed | test start | sum C_T | efficiency | evaluations (interactions) | left out (failed) |")
@@ -266,26 +298,38 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     for r in rows:
         for pr in r["per_run"]:
             for k, start in enumerate(pr["starts"]):
-                lines.append(f"| {r['task']} | {pr['seed']} | {start} | {pr['thrust'][k]:.1f} "
+                task = r["task"] if r["variant"] in PAPER_VARIANTS else f"{r['task']}, {r['variant']}"
+                lines.append(f"| {task} | {pr['seed']} | {start} | {pr['thrust'][k]:.1f} "
                              f"| {pr['efficiency'][k] * 100:.1f} % | {', '.join(map(str, pr['evaluations']))} "
                              f"| {pr['dropped_evaluations']} |")
     return "\n".join(lines) + "\n"
 
 
+def _mean_series(group: Sequence[Outcome], quantity: str) -> tuple[list[int], list[float]]:
+    """The seeds' mean of ``quantity`` from rest at the evaluations every seed has."""
+    grid = sorted({i for o in group for i in o.interactions})
+    common = [i for i in grid if all(i in o.interactions for o in group)]
+    return common, [float(np.mean([o.series(quantity)[o.interactions.index(i)] for o in group])) for i in common]
+
+
 def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) -> Path:
-    """Per task, the test total thrust (thrust task) or efficiency (GSLF) from rest against
-    interactions, one line per seed and their mean, with the best sinusoid and the
-    unactuated ray; GSLF's stage switches are marked."""
+    """Per task and reward schedule (:func:`groups`), the test total thrust (thrust task) or
+    efficiency (GSLF and its alternatives) from rest against interactions, one line per seed
+    and their mean, with the best sinusoid and the unactuated ray; stage switches are marked,
+    and an alternative's panel shows the paper's GSLF (mean of its seeds) for reference."""
     plt = pyplot()
-    tasks = [t for t in ("thrust", "efficiency") if any(o.task == t for o in outcomes)]
-    if not tasks:
+    panels = groups(outcomes)
+    if not panels:
         raise ValueError("no fin-ray outcome to draw")
-    fig, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.0), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        group = [o for o in outcomes if o.task == task]
+    cols = min(3, len(panels))
+    nrows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(6.0 * cols, 4.0 * nrows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    reference = {task: group for task, variant, group in panels if variant in PAPER_VARIANTS}
+    for ax, (task, variant, group) in zip(axes.flat, panels):
         quantity, key = ("thrust", "total_thrust") if task == "thrust" else ("efficiency", "efficiency")
         scale = 1.0 if task == "thrust" else 100.0
-        grid = sorted({i for o in group for i in o.interactions})
         for o in group:
             line, = ax.plot(o.interactions, o.series(quantity) * scale, lw=0.9, alpha=0.6, marker="o", ms=3,
                             label=f"seed {o.seed}")
@@ -299,19 +343,22 @@ def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) 
                 ax.annotate(f" {name}", (start, 1.0), xycoords=("data", "axes fraction"), va="top", fontsize=7,
                             color=line.get_color())
         if len(group) > 1:
-            common = [i for i in grid if all(i in o.interactions for o in group)]
+            common, mean = _mean_series(group, quantity)
             if common:
-                mean = [np.mean([o.series(quantity)[o.interactions.index(i)] for o in group]) * scale
-                        for i in common]
-                ax.plot(common, mean, color="k", lw=2, label=f"mean of {len(group)} seeds")
+                ax.plot(common, np.asarray(mean) * scale, color="k", lw=2, label=f"mean of {len(group)} seeds")
+        if variant not in PAPER_VARIANTS and task in reference:
+            common, mean = _mean_series(reference[task], quantity)
+            if common:
+                ax.plot(common, np.asarray(mean) * scale, color="0.3", lw=1.5, ls="-.",
+                        label=f"{variant_label(task, reference[task][0].variant)}, "
+                              f"{len(reference[task])} seed(s)")
         ax.axhline(float(baseline.cases[task][key]) * scale, color="tab:red", ls="--", lw=1.2,
                    label=f"best {task} sinusoid")
         ax.axhline(float(baseline.cases["unactuated"][key]) * scale, color="0.5", ls="--", lw=1.0, label="unactuated")
         ax.set_xlabel("interactions")
         ax.set_ylabel("total thrust sum C_T (test, from rest)" if task == "thrust"
                       else "efficiency % (test, from rest)")
-        ax.set_title(f"{'maximum thrust' if task == 'thrust' else 'maximum efficiency (GSLF)'}: "
-                     f"{group[0].run.label}, {len(group)} seed(s)", fontsize=10)
+        ax.set_title(f"{variant_label(task, variant)}: {group[0].run.label}, {len(group)} seed(s)", fontsize=10)
         ax.legend(fontsize=7)
     cpus = sorted({_cpu(o.run) for o in outcomes})
     fig.suptitle(f"fin ray at the paper's budget; dotted: periodic test starts. {'; '.join(cpus)}", fontsize=8)
