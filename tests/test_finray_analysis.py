@@ -342,6 +342,17 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     assert "| max efficiency, reward efficiency_increment: efficiency | - | - |" in text
     assert "| efficiency, efficiency_increment | " in text and figure is not None
 
+    # seeds are averaged at the evaluations' scheduled counts, not their exact ones (an
+    # evaluation due at 54,000 may run at 54,004)
+    from aptrl.analysis.paper import _mean_series
+
+    due = outcome(load_run(finray_run), last=3)
+    late = outcome(load_run(thrust_run), last=3)
+    late.interactions = [i + 3 for i in late.interactions]
+    assert int(load_run(finray_run).config["eval"]["every"]) == 8
+    assert late.scheduled == due.scheduled == [round(i / 8) * 8 for i in due.interactions]
+    assert _mean_series([due, late], "thrust")[0] == due.scheduled
+
     # fewer complete evaluations than asked for: the mean is over those there are
     assert outcome(load_run(finray_run), last=100).used == outcome(load_run(finray_run), last=100).interactions
     # a folder of another env, or with no complete evaluation, is refused by name

@@ -106,6 +106,13 @@ class Outcome:
         return float(self.run.status.get("wall_time", math.nan))
 
     @property
+    def scheduled(self) -> list[int]:
+        """The interaction count each evaluation was due at: :attr:`interactions` rounded to
+        the run's ``eval.every`` (unchanged for a run evaluated on a clock)."""
+        every = int(self.run.config.get("eval", {}).get("every", 0) or 0)
+        return [int(round(i / every)) * every for i in self.interactions] if every > 0 else list(self.interactions)
+
+    @property
     def final_interactions(self) -> int:
         return int(self.run.status.get("interactions", self.interactions[-1] if self.interactions else 0))
 
@@ -306,10 +313,12 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def _mean_series(group: Sequence[Outcome], quantity: str) -> tuple[list[int], list[float]]:
-    """The seeds' mean of ``quantity`` from rest at the evaluations every seed has."""
-    grid = sorted({i for o in group for i in o.interactions})
-    common = [i for i in grid if all(i in o.interactions for o in group)]
-    return common, [float(np.mean([o.series(quantity)[o.interactions.index(i)] for o in group])) for i in common]
+    """The seeds' mean of ``quantity`` from rest at the evaluations every seed has, matched by
+    their scheduled interaction counts (:attr:`Outcome.scheduled`: an evaluation due at 54,000
+    runs at 54,000-54,004, depending on when the workers' transitions arrive)."""
+    grid = sorted({i for o in group for i in o.scheduled})
+    common = [i for i in grid if all(i in o.scheduled for o in group)]
+    return common, [float(np.mean([o.series(quantity)[o.scheduled.index(i)] for o in group])) for i in common]
 
 
 def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) -> Path:
