@@ -13,7 +13,13 @@
 # then the five alternatives.
 # Watch it with `aptrl status "$RUNS"/p13-*` (progress, rate, time left, last test returns).
 # To stop cleanly: touch "$RUNS/STOP", then kill -INT the running `aptrl train`/`aptrl resume`
-# (it writes a checkpoint and marks the run interrupted); the script then stops too.
+# (it writes a checkpoint and marks the run interrupted); the script then stops too. A STOP
+# file left from an earlier stop is removed when the script starts.
+#
+# Machines that keep nothing between sessions: `bash scripts/carry_runs.sh` stops the campaign
+# cleanly and packs each unfinished run into carry/p13-NAME.tar.xz (aptrl pack: its logs and
+# its resumable checkpoint state only); commit those. A run folder missing from $RUNS whose
+# archive is in carry/ is unpacked here (aptrl unpack) and resumed.
 #
 # gslong, plateau and dinkel differ from gslf only after its r_GS stage, so they are forks
 # (`aptrl fork`) of gslf-sSEED from its last checkpoint before the switch at 30,000 (kept with
@@ -23,6 +29,7 @@ set -uo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 RUNS=${RUNS:-$here/runs/paper}
 mkdir -p "$RUNS"
+rm -f "$RUNS/STOP"
 START='[{}, {"start": "periodic", "periodic_cycles": 1}, {"start": "periodic", "periodic_cycles": 2}]'
 CAL=$here/docs/results/baseline-finray/calibration.json
 common=(finray --strategy apt --workers 2 --interactions 60000 --progress false
@@ -62,6 +69,11 @@ for name in "${runs[@]}"; do
     dinkel) reward=gs:0,dinkelbach:30000 ;;
     *) echo "unknown task in $name (thrust, gslf, effinc, plateau, gslong, lfonly, dinkel)"; exit 2 ;;
   esac
+  carried=$here/carry/p13-$name.tar.xz
+  if [ ! -e "$dir" ] && [ -f "$carried" ]; then
+    echo "$(date -u +%T) unpack $name from $carried"
+    aptrl unpack "$carried" --into "$RUNS" || break
+  fi
   if [ -f "$dir/status.json" ] && grep -q '"finished"' "$dir/status.json"; then
     echo "$(date -u +%T) $name finished already"; continue
   fi

@@ -25,4 +25,8 @@ mkdir -p "$dest"
 aptrl report "$dest" --baseline "$base" --html --title "$title"
 aptrl replay "$dest" --baseline "$base"
 aptrl paper "$here"/docs/results/p13-* --baseline "$base" --out "$here/docs/results/paper"
+if [ -f "$here/carry/$name.tar.xz" ]; then  # carried between machines while it ran: done with
+  rm -f "$here/carry/$name.tar.xz"
+  echo "removed carry/$name.tar.xz (the run has finished): commit its removal"
+fi
 du -sh "$dest"

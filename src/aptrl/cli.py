@@ -329,6 +329,45 @@ def cmd_status(argv: list[str]) -> int:
     return 0
 
 
+def cmd_pack(argv: list[str]) -> int:
+    from aptrl.training.archive import pack, read_manifest
+
+    p = argparse.ArgumentParser(
+        prog="aptrl pack",
+        description="Write a stopped run folder as one xz-compressed tar, to move it to another machine: its logs, "
+        "test episodes and figures, and of its checkpoints only what aptrl resume and aptrl fork need (the newest "
+        "good state, the states kept with --checkpoint-keep, and their replay-buffer segments), each checkpoint "
+        "file checked against its recorded size and SHA-256 first. A running run is refused: stop it with SIGINT "
+        "(a final checkpoint) first.",
+    )
+    p.add_argument("run", help="run folder (stopped, finished or lost)")
+    p.add_argument("--out", help="the archive (default: RUN_DIR.tar.xz beside the folder)")
+    p.add_argument("--preset", type=int, default=6, choices=range(10), metavar="0-9",
+                   help="xz preset (default 6)")
+    args = p.parse_args(argv)
+    out = pack(args.run, args.out, args.preset)
+    m = read_manifest(out)
+    print(f"{out}: {out.stat().st_size / 2**20:.1f} MiB; states {', '.join(m['states']) or 'none'} "
+          f"(at {m['interactions']} interactions), {m['segments']} buffer segments")
+    return 0
+
+
+def cmd_unpack(argv: list[str]) -> int:
+    from aptrl.training.archive import unpack
+
+    p = argparse.ArgumentParser(
+        prog="aptrl unpack",
+        description="Extract an archive written by aptrl pack into INTO/RUN_NAME (which must not exist) and check "
+        "its newest checkpoint (sizes, SHA-256, a readable state); then aptrl resume or aptrl fork it there.",
+    )
+    p.add_argument("archive", help="a .tar.xz written by aptrl pack")
+    p.add_argument("--into", default=".", help="folder to extract into (default: the current one)")
+    args = p.parse_args(argv)
+    run = unpack(args.archive, args.into)
+    print(f"{run}: unpacked; continue it with `aptrl resume {run}`")
+    return 0
+
+
 COMMANDS = {
     "train": (cmd_train, "train an agent (ST, SPT or APT) on an environment"),
     "resume": (cmd_resume, "continue an interrupted run from its checkpoint"),
@@ -339,6 +378,8 @@ COMMANDS = {
     "replay": (cmd_replay, "re-run a fin-ray test episode: vorticity and ray shapes"),
     "paper": (cmd_paper, "the paper's fin-ray claims side by side with run folders"),
     "status": (cmd_status, "where runs stand: progress, rate, time left, last test return, faults"),
+    "pack": (cmd_pack, "a stopped run as one file, to move it to another machine (its resumable state only)"),
+    "unpack": (cmd_unpack, "extract and check a packed run, ready to resume"),
 }
 
 
