@@ -1,48 +1,81 @@
 #!/usr/bin/env bash
 # Before the machine goes (the end of a working session, a job's wall-clock limit): stop the
-# paper campaign cleanly and pack each unfinished run so that another machine goes on with it.
+# paper campaign cleanly and pack the runs another machine still needs.
 #
 #   RUNS=/path/outside/the/work/tree bash scripts/carry_runs.sh
 #
-# 1. touch $RUNS/STOP and SIGINT every running learner (its pid from status.json): each writes
-#    a final checkpoint and marks its run interrupted, and scripts/paper_finray.sh stops;
-# 2. `aptrl pack` each p13 run that has not finished into carry/p13-NAME.tar.xz: its logs,
-#    episodes, newest good checkpoint state, the states kept for forks and their buffer
-#    segments, checked against their checksums (a fin-ray run at 25,000 interactions: about
-#    25 MB).
-# Commit carry/. On the next machine `RUNS=... bash scripts/paper_finray.sh NAME` unpacks the
-# archive and resumes the run; scripts/publish_run.sh removes the archive once it has finished.
+# 1. touch $RUNS/STOP and SIGINT every learner of a p13 run that is running on this machine
+#    (pid and boot id from its status.json): each writes a final checkpoint and marks its run
+#    interrupted, and scripts/paper_finray.sh stops after it;
+# 2. `aptrl pack` into carry/p13-NAME.tar.xz every p13 run not yet published under
+#    docs/results/, and every GSLF run whose forks (plateau, gslong, dinkel of its seed) are
+#    not all published, since they fork from its kept state before the switch: its logs,
+#    episodes, newest good checkpoint state, kept states and the buffer segments they read,
+#    checked against their checksums (a fin-ray run at 25,000 interactions: about 25 MB);
+# 3. remove the archives of carry/ that no run needs any more.
+# Commit carry/. On the next machine `RUNS=... bash scripts/paper_finray.sh NAME` unpacks an
+# archive it needs (a run, or a fork's source) and resumes.
 set -uo pipefail
+shopt -s nullglob
 here=$(cd "$(dirname "$0")/.." && pwd)
 RUNS=${RUNS:-$here/runs/paper}
+[ -d "$RUNS" ] || { echo "carry_runs.sh: no folder RUNS=$RUNS" >&2; exit 2; }
 mkdir -p "$here/carry"
 touch "$RUNS/STOP"
-for dir in "$RUNS"/p13-*/; do
-  dir=${dir%/}
-  pid=$(python3 - "$dir/status.json" <<'PY'
+published() { [ -d "$here/docs/results/$1" ]; }
+# the learner pid of a run running on this boot, or nothing
+live_pid() {
+  python3 - "$1/status.json" <<'PY'
 import json, sys
+from pathlib import Path
 try:
-    s = json.load(open(sys.argv[1]))
-except (OSError, ValueError):
-    s = {}
-print(s.get("pid", "") if s.get("state") == "running" else "")
+    s = json.loads(Path(sys.argv[1]).read_text())
+    boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    pid = int(s["pid"]) if s.get("state") == "running" and s.get("boot_id") == boot else 0
+    if pid and b"aptrl" in Path(f"/proc/{pid}/cmdline").read_bytes():
+        print(pid)
+except (OSError, ValueError, KeyError, TypeError):
+    pass
 PY
-)
-  if [ -n "$pid" ] && kill -0 "$pid" 2>/dev/null; then
-    echo "$(date -u +%T) stop $(basename "$dir") (learner pid $pid)"
-    kill -INT "$pid"
-    for _ in $(seq 600); do kill -0 "$pid" 2>/dev/null || break; sleep 1; done
-    if kill -0 "$pid" 2>/dev/null; then
-      echo "carry_runs.sh: $(basename "$dir"): pid $pid still alive after 10 min; not packed" >&2
-      continue
-    fi
-  fi
-done
-rc=0
+}
 for dir in "$RUNS"/p13-*/; do
   dir=${dir%/}
-  grep -q '"finished"' "$dir/status.json" 2>/dev/null && continue
-  echo "$(date -u +%T) pack $(basename "$dir")"
-  aptrl pack "$dir" --out "$here/carry/$(basename "$dir").tar.xz" || rc=1
+  pid=$(live_pid "$dir")
+  [ -n "$pid" ] || continue
+  echo "$(date -u +%T) stop $(basename "$dir") (learner pid $pid)"
+  kill -INT "$pid"
+  for _ in $(seq 600); do [ -n "$(live_pid "$dir")" ] || break; sleep 1; done
+  [ -z "$(live_pid "$dir")" ] || echo "carry_runs.sh: $(basename "$dir"): pid $pid still running after 10 min" >&2
+done
+needed() {  # does another machine still need run folder $1?
+  local name seed
+  name=$(basename "$1")
+  published "$name" || return 0
+  case $name in
+    p13-gslf-s*)
+      seed=${name##*-s}
+      for fork in plateau gslong dinkel; do published "p13-$fork-s$seed" || return 0; done ;;
+  esac
+  return 1
+}
+rc=0
+keep=()
+for dir in "$RUNS"/p13-*/; do
+  dir=${dir%/}
+  name=$(basename "$dir")
+  needed "$dir" || continue
+  keep+=("$name.tar.xz")
+  if [ -n "$(live_pid "$dir")" ]; then
+    echo "carry_runs.sh: $name is still running: not packed" >&2; rc=1; continue
+  fi
+  echo "$(date -u +%T) pack $name"
+  aptrl pack "$dir" --out "$here/carry/$name.tar.xz" || rc=1
+done
+for archive in "$here"/carry/p13-*.tar.xz; do
+  name=$(basename "$archive" .tar.xz)
+  printf '%s\n' "${keep[@]}" | grep -qx "$name.tar.xz" && continue
+  needed "$RUNS/$name" && continue  # carried from before and not unpacked here: still needed
+  echo "$(date -u +%T) remove carry/$name.tar.xz (published, and no fork needs it)"
+  rm -f "$archive"
 done
 exit $rc

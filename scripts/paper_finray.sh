@@ -69,6 +69,9 @@ for name in "${runs[@]}"; do
     dinkel) reward=gs:0,dinkelbach:30000 ;;
     *) echo "unknown task in $name (thrust, gslf, effinc, plateau, gslong, lfonly, dinkel)"; exit 2 ;;
   esac
+  if [ -d "$here/docs/results/p13-$name" ]; then
+    echo "$(date -u +%T) $name published already (docs/results/p13-$name)"; continue
+  fi
   carried=$here/carry/p13-$name.tar.xz
   if [ ! -e "$dir" ] && [ -f "$carried" ]; then
     echo "$(date -u +%T) unpack $name from $carried"
@@ -79,6 +82,11 @@ for name in "${runs[@]}"; do
   fi
   src=""; state=""
   if [ "$task" = gslong ] || [ "$task" = plateau ] || [ "$task" = dinkel ]; then
+    source_archive=$here/carry/p13-gslf-s$seed.tar.xz  # the fork source, carried from another machine
+    if [ ! -e "$RUNS/p13-gslf-s$seed" ] && [ -f "$source_archive" ]; then
+      echo "$(date -u +%T) unpack the fork source gslf-s$seed from $source_archive"
+      aptrl unpack "$source_archive" --into "$RUNS" || break
+    fi
     for d in "$RUNS/p13-gslf-s$seed" "$RUNS/forks/gslf-s$seed-pre30k"; do
       [ -d "$d/checkpoints" ] || continue
       state=$(state_before_switch "$d")

@@ -25,7 +25,9 @@ mkdir -p "$dest"
 aptrl report "$dest" --baseline "$base" --html --title "$title"
 aptrl replay "$dest" --baseline "$base"
 aptrl paper "$here"/docs/results/p13-* --baseline "$base" --out "$here/docs/results/paper"
-if [ -f "$here/carry/$name.tar.xz" ]; then  # carried between machines while it ran: done with
+# carried between machines while it ran: done with, unless forks start from its kept state
+# (a GSLF run; scripts/carry_runs.sh removes that one once its forks are published)
+if [ -f "$here/carry/$name.tar.xz" ] && [[ $name != p13-gslf-s* ]]; then
   rm -f "$here/carry/$name.tar.xz"
   echo "removed carry/$name.tar.xz (the run has finished): commit its removal"
 fi

@@ -88,7 +88,11 @@ def test_a_corrupt_newest_state_packs_the_previous_one(tmp_path):
     run = _fake_run(tmp_path / "r2")
     newest = run / "checkpoints" / "state-000006" / "state.pt"
     newest.write_bytes(newest.read_bytes()[:-20])
-    assert read_manifest(pack(run, tmp_path / "r2.tar.xz"))["states"] == ["state-000005", "state-000002"]
+    m = read_manifest(pack(run, tmp_path / "r2.tar.xz"))
+    assert m["states"] == ["state-000005", "state-000002"]
+    assert len(m["skipped"]) == 1 and m["skipped"][0].startswith("state-000006 at 60 interactions: ")
+    moved = unpack(tmp_path / "r2.tar.xz", tmp_path / "moved")
+    assert Checkpointer(moved / "checkpoints", capacity=25).load()[1]["interactions"] == 50
     for state in (run / "checkpoints").glob("state-*"):
         (state / "state.pt").write_bytes(b"")
     with pytest.raises(ValueError, match="no usable checkpoint.*state-000005/state.pt is truncated"):
@@ -148,13 +152,15 @@ def test_damaged_and_foreign_archives_are_refused_and_leave_nothing(tmp_path):
 
 def _source(out: Path, interactions: int = 300, **extra: Any) -> Path:
     """ST on the toy propulsor with GSLF-like stages, an evaluation every 100 interactions, a
-    state kept at 150 (a fork point)."""
+    state kept at 150 (a fork point), and a replay capacity of 60 transitions, so that the
+    oldest buffer segments are pruned while it runs."""
     values: dict[str, Any] = {
         "env": "aptrl/ToyPropulsor-v0", "strategy": "st", "interactions": interactions,
         "reward": "thrust:0,lf:1000", "out": str(out), "progress": False,
         "agent": {"hidden": (16, 16), "batch_size": 16},
         "schedule": {"learning_starts": 50, "random_steps": 50},
-        "eval": {"every": 100, "episodes": 1, "wait": True}, "checkpoint_keep": (150,), **extra,
+        "eval": {"every": 100, "episodes": 1, "wait": True}, "checkpoint_keep": (150,), "buffer_size": 60,
+        "checkpoint_interval": 0.5, **extra,
     }
     train(from_dict(TrainConfig, values))
     return out
@@ -162,6 +168,7 @@ def _source(out: Path, interactions: int = 300, **extra: Any) -> Path:
 
 def test_a_packed_run_resumes_and_forks_in_its_new_place(tmp_path):
     run = _source(tmp_path / "old" / "toy")
+    assert not (run / "checkpoints" / "buffer" / "seg-000000.npy").exists()  # pruned
     assert main(["pack", str(run), "--out", str(tmp_path / "toy.tar.xz")]) == 0
     assert main(["unpack", str(tmp_path / "toy.tar.xz"), "--into", str(tmp_path / "new")]) == 0
     moved = tmp_path / "new" / "toy"
@@ -178,3 +185,83 @@ def test_a_packed_run_resumes_and_forks_in_its_new_place(tmp_path):
     state = read_manifest(tmp_path / "toy.tar.xz")["states"][1]
     forked = fork(moved, tmp_path / "new" / "fork", reward="thrust:0,lf:200", interactions=300, state=state)
     assert forked.interactions == 300
+
+
+def test_a_run_whose_buffer_was_pruned_packs_what_its_state_reads(tmp_path):
+    """With a replay capacity below the transitions collected, the oldest segments are gone
+    from the folder but still listed by the state: pack takes the ones a load reads."""
+    run = tmp_path / "small"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"config": {"buffer_size": 25}}))
+    ck = Checkpointer(run / "checkpoints", capacity=25)
+    for i in range(6):
+        ck.save({"w": torch.full((3,), float(i))}, {"interactions": 10 * (i + 1)}, _records(10, 10 * i))
+    assert not (run / "checkpoints" / "buffer" / "seg-000000.npy").exists()
+    archive = pack(run, tmp_path / "small.tar.xz")
+    with tarfile.open(archive) as tar:
+        segments = sorted(n.split("/")[-1] for n in tar.getnames() if "/buffer/seg-" in n)
+    assert segments == ["seg-000003.npy", "seg-000004.npy", "seg-000005.npy"]
+    _, meta, records = Checkpointer(unpack(archive, tmp_path / "out") / "checkpoints", capacity=25).load()
+    assert meta["interactions"] == 60 and records["wall_time"].tolist() == list(range(35, 60))
+
+
+def test_a_kept_state_that_fails_its_checks_is_left_out_with_a_warning(tmp_path, capsys):
+    run = _fake_run(tmp_path / "r5")
+    kept = run / "checkpoints" / "state-000002" / "state.pt"
+    kept.write_bytes(kept.read_bytes()[:-8] + b"\0" * 8)
+    assert main(["pack", str(run), "--out", str(tmp_path / "r5.tar.xz")]) == 0
+    m = read_manifest(tmp_path / "r5.tar.xz")
+    assert m["states"] == ["state-000006"] and m["kept_interactions"] == []
+    assert "warning: left out state-000002 (kept) at 20 interactions" in capsys.readouterr().err
+
+
+def test_an_interrupted_pack_or_unpack_leaves_nothing(tmp_path, monkeypatch):
+    run = _fake_run(tmp_path / "r6")
+    real_add = tarfile.TarFile.add
+    calls = []
+
+    def failing_add(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+        return real_add(self, *args, **kwargs)
+
+    monkeypatch.setattr(tarfile.TarFile, "add", failing_add)
+    with pytest.raises(ValueError, match="cannot write the archive .*r6.tar.xz: .*No space left"):
+        pack(run, tmp_path / "r6.tar.xz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r6"]  # no archive, no .tmp
+    monkeypatch.setattr(tarfile.TarFile, "add", real_add)
+    archive = pack(run, tmp_path / "r6.tar.xz")
+
+    def interrupted(self, name=None):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Checkpointer, "load", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        unpack(archive, tmp_path / "out")
+    assert list((tmp_path / "out").iterdir()) == []  # neither the run nor its staging folder
+    with pytest.raises(ValueError, match="is a folder"):
+        pack(run, tmp_path / "out")
+
+
+def test_links_and_absolute_paths_in_an_archive_are_refused(tmp_path):
+    run = _fake_run(tmp_path / "r7")
+    (run / "link.csv").symlink_to(run / "metrics.csv")  # a link in the folder is not packed
+    archive = pack(run, tmp_path / "r7.tar.xz")
+    with tarfile.open(archive) as tar:
+        assert "r7/link.csv" not in tar.getnames()
+        manifest = tar.getmember(f"r7/{MANIFEST}")
+        payload = tar.extractfile(manifest).read()
+    for bad in ("link", "/etc/r7-absolute"):
+        forged = tmp_path / f"forged-{bad.strip('/').replace('/', '-')}.tar.xz"
+        with tarfile.open(forged, "w:xz") as tar:
+            tar.addfile(manifest, io.BytesIO(payload))
+            if bad == "link":
+                info = tarfile.TarInfo("r7/escape")
+                info.type, info.linkname = tarfile.SYMTYPE, "/etc/passwd"
+                tar.addfile(info)
+            else:
+                tar.add(run / "metrics.csv", arcname=bad)
+        with pytest.raises(ValueError, match="not a packed run"):
+            unpack(forged, tmp_path / "out")
+        assert not (tmp_path / "out" / "r7").exists()

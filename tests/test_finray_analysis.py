@@ -351,7 +351,8 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     late.interactions = [i + 3 for i in late.interactions]
     assert int(load_run(finray_run).config["eval"]["every"]) == 8
     assert late.scheduled == due.scheduled == [round(i / 8) * 8 for i in due.interactions]
-    assert _mean_series([due, late], "thrust")[0] == due.scheduled
+    at, mean = _mean_series([due, late], "thrust")
+    assert at == due.scheduled and mean == pytest.approx(list(due.series("thrust")))  # the same episodes
 
     # fewer complete evaluations than asked for: the mean is over those there are
     assert outcome(load_run(finray_run), last=100).used == outcome(load_run(finray_run), last=100).interactions
@@ -377,3 +378,5 @@ def test_paper_table_names_each_seeds_machine_when_they_differ():
     two = {"per_run": [{"seed": 0, "wall_time": 7200.0, "cpu": "host vm, CPU not recorded"},
                        {"seed": 1, "wall_time": float("nan"), "cpu": "AMD EPYC"}]}
     assert _where(two) == "seed 0: 2.0 h, host vm, CPU not recorded; seed 1: ?, AMD EPYC"
+    one["per_run"][1]["wall_time"] = float("nan")  # a time missing: each seed's own, not a mean
+    assert _where(one) == "seed 0: 2.0 h, AMD EPYC; seed 1: ?, AMD EPYC"

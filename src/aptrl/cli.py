@@ -347,8 +347,11 @@ def cmd_pack(argv: list[str]) -> int:
     args = p.parse_args(argv)
     out = pack(args.run, args.out, args.preset)
     m = read_manifest(out)
+    kept = f", kept at {', '.join(map(str, m['kept_interactions']))}" if m["kept_interactions"] else ""
     print(f"{out}: {out.stat().st_size / 2**20:.1f} MiB; states {', '.join(m['states']) or 'none'} "
-          f"(at {m['interactions']} interactions), {m['segments']} buffer segments")
+          f"(newest at {m['interactions']} interactions{kept}), {m['segments']} buffer segments")
+    for why in m["skipped"]:
+        print(f"aptrl pack: warning: left out {why}", file=sys.stderr)
     return 0
 
 

@@ -99,7 +99,7 @@ class Outcome:
         """The reward schedule the run trained with (``thrust``, ``gslf``, or an alternative
         such as ``efficiency_increment`` or ``gs:0,lf:plateau``): seeds are pooled only
         within one, so an alternative never enters the paper's GSLF row."""
-        return str(self.run.config.get("reward") or self.run.config.get("env_kwargs", {}).get("reward", "thrust"))
+        return str(self.run.config.get("reward") or (self.run.config.get("env_kwargs") or {}).get("reward", "thrust"))
 
     @property
     def wall_time(self) -> float:
@@ -264,7 +264,7 @@ def _where(row: dict[str, Any]) -> str:
     """Wall time and machine of a task's runs: once for all when they ran on one CPU (the
     mean time), else per seed, since runs on different machines differ in speed."""
     runs = row["per_run"]
-    if len({pr["cpu"] for pr in runs}) == 1:
+    if len({pr["cpu"] for pr in runs}) == 1 and all(math.isfinite(pr["wall_time"]) for pr in runs):
         ok = [pr["wall_time"] for pr in runs if math.isfinite(pr["wall_time"])]
         each = _hours(float(np.mean(ok))) if ok else "?"
         return f"{each}{' each' if len(runs) > 1 else ''}, {runs[0]['cpu']}"

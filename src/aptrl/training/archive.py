@@ -8,20 +8,25 @@ most of it is checkpoint history: ``aptrl resume`` and ``aptrl fork`` need only
   ``workers.json``, which names processes of the old machine),
 * the newest state that passes its checks, the states kept with ``checkpoint_keep`` (fork
   points), and
-* the replay-buffer segments those states list (:mod:`.checkpointer`).
+* the replay-buffer segments those states read (their last ``buffer_size`` transitions,
+  :meth:`.Checkpointer.needed_segments`).
 
 :func:`pack` writes exactly that as an xz-compressed tar with the run's folder name at its
-top and a manifest (``ARCHIVE.json``: source, states, interactions), after checking every
-checkpoint file it takes against its recorded size and SHA-256. xz also removes most of the
-buffer's redundancy (each transition's next observation is the next one's observation):
-a fin-ray buffer packs to about half its size. :func:`unpack` refuses to overwrite a folder,
-extracts with the tar ``data`` filter (no absolute paths, links out of the folder or device
-files), and reads the newest state back through :class:`.Checkpointer`, so a damaged archive
-fails at once, with the file named, rather than at resume.
+top and a manifest (``ARCHIVE.json``: source, states, interactions, and any state it had to
+leave out, with the reason), after checking every checkpoint file it takes against its
+recorded size and SHA-256; the archive appears under its name only once complete. xz also
+removes most of the buffer's redundancy (each transition's next observation is the next
+one's observation): a fin-ray buffer segment packs to about half its size.
+
+:func:`unpack` refuses to overwrite a folder and any member that is not a plain file or
+folder inside the run's own folder, extracts into a hidden temporary folder, reads every
+packed state back through :class:`.Checkpointer` (the checks a resume makes), and only then
+renames it into place: a damaged archive or an interrupted unpack leaves nothing that a
+later resume could mistake for the run.
 
 A running run is refused: stop it first (SIGINT or SIGTERM writes a final checkpoint, so no
 transition is lost); a run killed without one (``aptrl status``: lost) packs from its newest
-checkpoint, like a resume.
+checkpoint, as a resume would.
 """
 
 from __future__ import annotations
@@ -38,19 +43,30 @@ from typing import Any
 
 from aptrl.machine import boot_id
 from aptrl.processes import alive as pid_alive
-from aptrl.training.checkpointer import Checkpointer, CheckpointError
+from aptrl.training.checkpointer import FORMAT, Checkpointer, CheckpointError
 
+ARCHIVE_FORMAT = 1
+"""Version of the archive layout (``aptrl_archive`` in the manifest)."""
 MANIFEST = "ARCHIVE.json"
 """Name of the manifest at the top of the run folder inside an archive."""
 LEFT_BEHIND = ("workers.json",)
 """Files of a run folder that describe the old machine's processes and stay behind."""
+_ARCHIVE_ERRORS = (tarfile.TarError, lzma.LZMAError, EOFError, OSError, KeyError)
 
 
 def _meta(state: Path) -> dict[str, Any] | None:
     try:
-        return json.loads((state / "meta.json").read_text())
-    except (OSError, ValueError):
+        return dict(json.loads((state / "meta.json").read_text()))
+    except (OSError, ValueError, TypeError):
         return None
+
+
+def _capacity(run: Path) -> int:
+    """The run's replay capacity (``buffer_size`` in config.json; unbounded if it names none)."""
+    try:
+        return int(json.loads((run / "config.json").read_text())["config"]["buffer_size"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 1 << 62
 
 
 def _still_running(run: Path) -> str | None:
@@ -68,28 +84,36 @@ def _still_running(run: Path) -> str | None:
     return None
 
 
-def resumable_states(checkpoints: Path) -> list[Path]:
-    """The states a moved run needs: the newest one that passes its checks, then every kept
-    one (fork points) that does; raises :class:`CheckpointError` naming each failure when no
-    state passes."""
-    errors: list[str] = []
+def _check_state(checkpointer: Checkpointer, state: Path, meta: dict[str, Any]) -> None:
+    """The checks a load makes, without loading: format, files, the segments it reads."""
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {state} has format {meta.get('format')!r}; this version reads {FORMAT}")
+    for name, info in meta["files"].items():
+        Checkpointer._check(state / name, info)
+    for seg in checkpointer.needed_segments(meta):
+        Checkpointer._check(checkpointer.buffer_dir / seg["name"], seg)
+
+
+def resumable_states(checkpoints: Path, capacity: int) -> tuple[list[Path], list[str]]:
+    """``(states, skipped)``: the newest state that passes its checks, then every kept one
+    (fork points) that does; and why each state that would have been taken was not. Raises
+    :class:`CheckpointError` naming each failure when no state passes."""
+    checkpointer = Checkpointer(checkpoints, capacity)
+    skipped: list[str] = []
     newest: Path | None = None
     kept: list[Path] = []
-    buffer = checkpoints / "buffer"
-    for state in sorted(checkpoints.glob("state-[0-9]*"), reverse=True):
+    for state in checkpointer.states():
         meta = _meta(state)
         if meta is None:
-            errors.append(f"{state / 'meta.json'} is missing or unreadable")
+            skipped.append(f"{state / 'meta.json'} is missing, truncated or corrupt")
             continue
         if newest is not None and not meta.get("kept"):
             continue
         try:
-            for name, info in meta["files"].items():
-                Checkpointer._check(state / name, info)
-            for seg in meta["segments"]:
-                Checkpointer._check(buffer / seg["name"], seg)
+            _check_state(checkpointer, state, meta)
         except (CheckpointError, KeyError) as exc:
-            errors.append(str(exc))
+            skipped.append(f"{state.name}{' (kept)' if meta.get('kept') else ''} at "
+                           f"{meta.get('interactions', '?')} interactions: {exc}")
             continue
         if newest is None:
             newest = state
@@ -97,14 +121,14 @@ def resumable_states(checkpoints: Path) -> list[Path]:
             kept.append(state)
     if newest is None:
         raise CheckpointError(f"no usable checkpoint in {checkpoints}"
-                              + (": " + "; ".join(errors) if errors else " (no state directory)"))
-    return [newest, *kept]
+                              + (": " + "; ".join(skipped) if skipped else " (no state directory)"))
+    return [newest, *kept], skipped
 
 
 def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6) -> Path:
     """Write ``run_dir`` (stopped) as ``out`` (default ``RUN_DIR.tar.xz`` beside it): its logs and
-    episodes, its newest good checkpoint state, its kept states and their buffer segments.
-    A run without checkpoints packs its logs alone (a resume then starts it again)."""
+    episodes, its newest good checkpoint state, its kept states and the buffer segments they
+    read. A run without checkpoints packs its logs alone (a resume then starts it again)."""
     run = Path(run_dir).resolve()
     if not (run / "config.json").is_file():
         raise FileNotFoundError(f"{run} is not a run folder (no config.json)")
@@ -114,58 +138,74 @@ def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6) ->
     out = Path(out) if out is not None else run.with_name(run.name + ".tar.xz")
     if out.resolve().is_relative_to(run):
         raise ValueError(f"the archive {out} must not lie inside the run folder {run}")
+    if out.is_dir():
+        raise ValueError(f"the archive {out} is a folder; give a file name (RUN.tar.xz)")
     checkpoints = run / "checkpoints"
     states: list[Path] = []
+    skipped: list[str] = []
     segments: list[str] = []
     if checkpoints.is_dir() and any(checkpoints.glob("state-[0-9]*")):
-        states = resumable_states(checkpoints)
+        checkpointer = Checkpointer(checkpoints, _capacity(run))
+        states, skipped = resumable_states(checkpoints, checkpointer.capacity)
         names: set[str] = set()
         for state in states:
-            names.update(seg["name"] for seg in _meta(state)["segments"])  # type: ignore[index]
+            names.update(seg["name"] for seg in checkpointer.needed_segments(_meta(state) or {}))
         segments = sorted(names)
-    newest = _meta(states[0]) if states else None
+    metas = [_meta(s) or {} for s in states]
     manifest = {
-        "aptrl_archive": 1,
+        "aptrl_archive": ARCHIVE_FORMAT,
         "run": run.name,
         "source": str(run),
         "packed": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "states": [s.name for s in states],
-        "interactions": int(newest["interactions"]) if newest else None,
-        "kept_interactions": [int(_meta(s)["interactions"]) for s in states[1:]],  # type: ignore[index]
+        "interactions": int(metas[0].get("interactions", 0)) if metas else None,
+        "kept_interactions": [int(m.get("interactions", 0)) for m in metas[1:]],
         "segments": len(segments),
+        "skipped": skipped,
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    with tarfile.open(tmp, "w:xz", preset=preset) as tar:
-        for path in sorted(run.rglob("*")):
-            rel = path.relative_to(run)
-            if rel.parts[0] == "checkpoints" or (len(rel.parts) == 1 and rel.name in LEFT_BEHIND):
-                continue
-            if path.is_file():
-                tar.add(path, arcname=str(Path(run.name) / rel), recursive=False)
-        for state in states:
-            tar.add(state, arcname=str(Path(run.name) / "checkpoints" / state.name))
-        for name in segments:
-            tar.add(checkpoints / "buffer" / name, arcname=str(Path(run.name) / "checkpoints" / "buffer" / name))
-        data = (json.dumps(manifest, indent=1) + "\n").encode()
-        info = tarfile.TarInfo(str(Path(run.name) / MANIFEST))
-        info.size, info.mtime = len(data), int(time.time())
-        tar.addfile(info, io.BytesIO(data))
-    os.replace(tmp, out)
+    try:
+        with tarfile.open(tmp, "w:xz", preset=preset) as tar:
+            for path in sorted(run.rglob("*")):
+                rel = path.relative_to(run)
+                if rel.parts[0] == "checkpoints" or (len(rel.parts) == 1 and rel.name in LEFT_BEHIND):
+                    continue
+                if path.is_file() and not path.is_symlink():  # links would not unpack (see unpack)
+                    tar.add(path, arcname=str(Path(run.name) / rel), recursive=False)
+            for state in states:
+                tar.add(state, arcname=str(Path(run.name) / "checkpoints" / state.name))
+            for name in segments:
+                tar.add(checkpoints / "buffer" / name, arcname=str(Path(run.name) / "checkpoints" / "buffer" / name))
+            data = (json.dumps(manifest, indent=1) + "\n").encode()
+            info = tarfile.TarInfo(str(Path(run.name) / MANIFEST))
+            info.size, info.mtime = len(data), int(time.time())
+            tar.addfile(info, io.BytesIO(data))
+        os.replace(tmp, out)
+    except BaseException as exc:  # a half-written archive never stays, under either name
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, _ARCHIVE_ERRORS):
+            raise ValueError(f"cannot write the archive {out}: {exc}") from exc
+        raise
     return out
 
 
 def read_manifest(archive: str | Path) -> dict[str, Any]:
-    """The manifest of an archive written by :func:`pack` (ValueError if it has none)."""
+    """The manifest of an archive written by :func:`pack` (ValueError if it is not one)."""
     try:
-        return _read_manifest(archive)
-    except (tarfile.TarError, lzma.LZMAError, EOFError, OSError) as exc:
+        manifest = _read_manifest(archive)
+    except _ARCHIVE_ERRORS as exc:
         raise ValueError(f"{archive} is not a readable packed run ({exc})") from exc
+    if manifest.get("aptrl_archive") != ARCHIVE_FORMAT or not isinstance(manifest.get("run"), str) \
+            or not isinstance(manifest.get("states"), list):
+        raise ValueError(f"{archive} has a manifest of another kind or version (aptrl_archive "
+                         f"{manifest.get('aptrl_archive')!r}; this version reads {ARCHIVE_FORMAT})")
+    return manifest
 
 
 def _read_manifest(archive: str | Path) -> dict[str, Any]:
     with tarfile.open(archive, "r:*") as tar:
-        tops = {Path(m.name).parts[0] for m in tar.getmembers() if m.name}
+        tops = {Path(m.name).parts[0] for m in tar.getmembers() if Path(m.name).parts}
         if len(tops) != 1:
             raise ValueError(f"{archive} is not a packed run: it has {len(tops)} top-level entries, not one folder")
         try:
@@ -178,25 +218,34 @@ def _read_manifest(archive: str | Path) -> dict[str, Any]:
 
 
 def unpack(archive: str | Path, into: str | Path = ".") -> Path:
-    """Extract ``archive`` into ``into/RUN_NAME`` (which must not exist) and check its newest
-    checkpoint state; returns the run folder, ready for ``aptrl resume`` or ``aptrl fork``."""
+    """Extract ``archive`` into ``into/RUN_NAME`` (which must not exist), check every packed
+    checkpoint state, and only then put the folder in place; returns it, ready for ``aptrl
+    resume`` or ``aptrl fork``."""
     archive = Path(archive)
     if not archive.is_file():
         raise FileNotFoundError(f"no archive {archive}")
     manifest = read_manifest(archive)
+    name = manifest["run"]
     into = Path(into)
-    run = into / manifest["run"]
+    run = into / name
     if run.exists():
         raise FileExistsError(f"{run} exists; unpack into another folder, or move it away first")
     into.mkdir(parents=True, exist_ok=True)
+    staging = into / f".{name}.unpacking"
+    shutil.rmtree(staging, ignore_errors=True)  # left by an unpack that was killed
     try:
-        _extract(archive, into, manifest["run"])
-        if manifest["states"]:
-            # the same checks a resume makes (sizes, SHA-256, readable state), now rather than later
-            Checkpointer(run / "checkpoints", capacity=1 << 62).load(manifest["states"][0])
-    except (tarfile.TarError, lzma.LZMAError, EOFError, CheckpointError) as exc:
-        shutil.rmtree(run, ignore_errors=True)  # ours: it did not exist before
-        raise ValueError(f"{archive} is damaged, nothing unpacked: {exc}") from exc
+        _extract(archive, staging, name)
+        folder = staging / name
+        checkpointer = Checkpointer(folder / "checkpoints", _capacity(folder))
+        for state in manifest["states"]:  # the checks a resume or fork makes, now rather than later
+            checkpointer.load(state)
+        folder.rename(run)
+    except BaseException as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        if isinstance(exc, (*_ARCHIVE_ERRORS, CheckpointError)):
+            raise ValueError(f"{archive} is damaged, nothing unpacked: {exc}") from exc
+        raise
+    shutil.rmtree(staging, ignore_errors=True)
     return run
 
 
@@ -204,9 +253,11 @@ def _extract(archive: Path, into: Path, name: str) -> None:
     with tarfile.open(archive, "r:*") as tar:
         for member in tar.getmembers():  # what pack writes, and nothing that could leave the folder
             parts = Path(member.name).parts
-            if (Path(member.name).is_absolute() or ".." in parts or parts[0] != name
+            if (not parts or Path(member.name).is_absolute() or ".." in parts or parts[0] != name
                     or not (member.isfile() or member.isdir())):
-                raise ValueError(f"{archive} is not a packed run: it holds {member.name!r}")
+                raise ValueError(f"{archive} is not a packed run: it holds {member.name!r}"
+                                 + ("" if member.isfile() or member.isdir() else " (a link or special file)"))
+        into.mkdir(parents=True)
         if hasattr(tarfile, "data_filter"):  # Python >= 3.10.12 / 3.11.4
             tar.extractall(into, filter="data")
         else:  # pragma: no cover - the members were checked above

@@ -212,10 +212,7 @@ class Checkpointer:
         except Exception as exc:  # the unpickler's errors have many types
             raise CheckpointError(f"checkpoint file {path / 'state.pt'} cannot be read ({exc})") from exc
         parts: list[np.ndarray] = []
-        have = 0
-        for seg in reversed(meta["segments"]):  # only the last `capacity` transitions are needed
-            if have >= self.capacity:
-                break
+        for seg in self.needed_segments(meta):
             seg_path = self.buffer_dir / seg["name"]
             self._check(seg_path, seg)
             part = np.load(seg_path, allow_pickle=False)
@@ -224,11 +221,22 @@ class Checkpointer:
                     f"buffer segment {seg_path} holds {len(part)} transitions, expected {seg['count']}"
                 )
             parts.append(part)
-            have += len(part)
-        records = np.concatenate(parts[::-1]) if parts else np.empty(0)
+        records = np.concatenate(parts) if parts else np.empty(0)
         if len(records) > self.capacity:
             records = records[-self.capacity :]
         return state, meta, records
+
+    def needed_segments(self, meta: dict[str, Any]) -> list[dict[str, Any]]:
+        """The segments of a state's ``meta`` that hold its last ``capacity`` transitions,
+        oldest first: what a load reads (older ones may have been pruned already)."""
+        needed: list[dict[str, Any]] = []
+        have = 0
+        for seg in reversed(meta["segments"]):
+            if have >= self.capacity:
+                break
+            needed.append(seg)
+            have += int(seg["count"])
+        return needed[::-1]
 
     @staticmethod
     def _check(path: Path, info: dict[str, Any]) -> None:

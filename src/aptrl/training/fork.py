@@ -109,7 +109,7 @@ def fork(source: str | Path, out: str | Path, reward: str | None = None, interac
             shutil.copy2(item, tmp / item.name)
     (tmp / "checkpoints" / "buffer").mkdir(parents=True)
     shutil.copytree(src / "checkpoints" / name, tmp / "checkpoints" / name)
-    for segment in meta["segments"]:
+    for segment in checkpointer.needed_segments(meta):  # older ones may have been pruned
         shutil.copy2(src / "checkpoints" / "buffer" / segment["name"], tmp / "checkpoints" / "buffer" / segment["name"])
     origin = {"run": str(src.resolve()), "state": name, "interactions": n, "updates": int(meta["updates"]),
               "wall_time": float(meta["wall_time"]), "reward": old_reward, "interactions_budget": old_budget}
