@@ -36,3 +36,18 @@ def test_boot_id_reads_the_kernel_file_and_gives_none_without_one(tmp_path):
     f.write_text("3f1c9a2e-0000-4000-8000-000000000001\n")
     assert machine.boot_id(str(f)) == "3f1c9a2e-0000-4000-8000-000000000001"
     assert machine.boot_id(str(tmp_path / "absent")) is None
+
+
+def test_cpu_generation_tells_masked_model_names_apart(tmp_path):
+    """Hypervisors mask the model name; family and model of the first processor still say
+    which generation it is, and a CPU without them (aarch64) gives nothing."""
+    from aptrl.machine import cpu_generation
+
+    amd = tmp_path / "amd"
+    amd.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 23\nmodel\t\t: 1\n"
+                   "model name\t: AMD EPYC\n\nprocessor\t: 1\ncpu family\t: 25\nmodel\t\t: 17\n")
+    assert cpu_generation(str(amd)) == "family 23 model 1"
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd\nCPU part\t: 0xd0c\n")
+    assert cpu_generation(str(arm)) == ""
+    assert cpu_generation(str(tmp_path / "missing")) == ""

@@ -40,6 +40,27 @@ def cpu_model(path: str = "/proc/cpuinfo") -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_generation(path: str = "/proc/cpuinfo") -> str:
+    """x86 ``family F model M`` of the first processor ("" elsewhere): hypervisors often mask
+    the model name (``AMD EPYC``, ``Intel(R) Xeon(R) Processor``), and family and model tell
+    the generations apart (AMD family 23 model 1 is a first-generation EPYC, 25 a third)."""
+    try:
+        text = Path(path).read_text()
+    except OSError:
+        return ""
+    found: dict[str, str] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip().lower()
+        if key in ("cpu family", "model") and key not in found:
+            found[key] = value.strip()
+        if not line.strip() and found:  # the end of the first processor's block
+            break
+    if "cpu family" in found and found.get("model", "").isdigit():
+        return f"family {found['cpu family']} model {found['model']}"
+    return ""
+
+
 def usable_cores() -> int:
     """Logical CPUs this process may run on (its affinity mask; a container or ``taskset``
     can allow fewer than the machine has)."""
@@ -50,14 +71,19 @@ def usable_cores() -> int:
 
 
 def cpu_summary() -> str:
-    """One line to print beside a figure: model, usable cores and speed features, e.g.
-    ``Intel(R) Xeon(R) Processor, 2 cores (amx_bf16, amx_tile, avx512_bf16, avx512f)``."""
+    """One line to print beside a figure: model (with its x86 family and model number), usable
+    cores and speed features, e.g. ``Intel(R) Xeon(R) Processor (family 6 model 143), 2 cores
+    (amx_bf16, amx_tile, avx512_bf16, avx512f)`` or ``AMD EPYC (family 23 model 1), 2 cores
+    (avx2; no AVX-512/AMX)``."""
     flags = cpu_flags()
     if not flags:
         features = "features unknown"
     else:
-        features = ", ".join(f for f in SPEED_FLAGS if f in flags) or "no AVX-512/AMX"
-    return f"{cpu_model()}, {usable_cores()} cores ({features})"
+        features = ", ".join(f for f in SPEED_FLAGS if f in flags) or (
+            "avx2; no AVX-512/AMX" if "avx2" in flags else "no AVX2/AVX-512/AMX")
+    generation = cpu_generation()
+    model = f"{cpu_model()} ({generation})" if generation else cpu_model()
+    return f"{model}, {usable_cores()} cores ({features})"
 
 
 #: the columns of the ``cpu`` line of ``/proc/stat``, in jiffies (``man 5 proc``)
