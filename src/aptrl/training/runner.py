@@ -28,7 +28,7 @@ import torch
 
 from aptrl.envs.rewards import NEVER
 from aptrl.envs.spec import EnvSpec
-from aptrl.machine import boot_id
+from aptrl.machine import boot_id, cpu_summary
 from aptrl.training.backends import LocalBackend
 from aptrl.training.checkpointer import Checkpointer
 from aptrl.training.config import TrainConfig
@@ -362,8 +362,8 @@ class Runner:
             self.write_pids()
             telemetry.log(
                 f"training {cfg.env} with {cfg.strategy.upper()} x{self.n_workers} ({cfg.algo}), "
-                f"{cfg.interactions} interactions -> {self.run_dir.path}"
-            )
+                f"{cfg.interactions} interactions -> {self.run_dir.path}, on {cpu_summary()}"
+            )  # each leg of a resumed run names its own machine here
             self.loop()
             if self.stopped_by == "time_limit":
                 telemetry.log(f"time limit of {cfg.time_limit:g} s reached at {learner.interactions} interactions")
