@@ -329,6 +329,31 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     assert figure is not None and figure.stat().st_size > 10_000
     assert main(["paper", str(finray_run), "--baseline", str(baseline_dir)]) == 0
 
+    # an alternative reward schedule gets its own row and panel, after the paper's GSLF, whose
+    # seeds it never joins; the paper's columns stay empty for it
+    alt = tmp_path / "effinc"
+    shutil.copytree(finray_run, alt)
+    meta["config"]["reward"] = "efficiency_increment"
+    (alt / "config.json").write_text(json.dumps(meta))
+    text, rows, figure = paper_table([alt, finray_run, thrust_run], baseline_dir, last=3, out=tmp_path / "alt")
+    assert [(r["task"], r["variant"], len(r["runs"])) for r in rows] == [
+        ("thrust", "thrust", 1), ("efficiency", "gslf", 1), ("efficiency", "efficiency_increment", 1)]
+    assert rows[2]["paper"] is None and rows[2]["rest"]["mean"] == pytest.approx(eff_row["rest"]["mean"])
+    assert "| max efficiency, reward efficiency_increment: efficiency | - | - |" in text
+    assert "| efficiency, efficiency_increment | " in text and figure is not None
+
+    # seeds are averaged at the evaluations' scheduled counts, not their exact ones (an
+    # evaluation due at 54,000 may run at 54,004)
+    from aptrl.analysis.paper import _mean_series
+
+    due = outcome(load_run(finray_run), last=3)
+    late = outcome(load_run(thrust_run), last=3)
+    late.interactions = [i + 3 for i in late.interactions]
+    assert int(load_run(finray_run).config["eval"]["every"]) == 8
+    assert late.scheduled == due.scheduled == [round(i / 8) * 8 for i in due.interactions]
+    at, mean = _mean_series([due, late], "thrust")
+    assert at == due.scheduled and mean == pytest.approx(list(due.series("thrust")))  # the same episodes
+
     # fewer complete evaluations than asked for: the mean is over those there are
     assert outcome(load_run(finray_run), last=100).used == outcome(load_run(finray_run), last=100).interactions
     # a folder of another env, or with no complete evaluation, is refused by name
@@ -339,3 +364,19 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     with pytest.raises(ValueError, match="no complete test evaluation"):
         outcome(load_run(bare))
     assert main(["paper", str(bare), "--baseline", str(baseline_dir)]) == 2
+
+
+def test_paper_table_names_each_seeds_machine_when_they_differ():
+    """Seeds run on different CPUs get their own wall time and machine in the table; seeds on
+    one CPU share the mean time ("each"); a run that recorded no CPU says so."""
+    from aptrl.analysis.paper import _where
+
+    one = {"per_run": [{"seed": 0, "wall_time": 7200.0, "cpu": "AMD EPYC"},
+                       {"seed": 1, "wall_time": 8000.0, "cpu": "AMD EPYC"}]}
+    assert _where(one) == "2.1 h each, AMD EPYC"
+    assert _where({"per_run": one["per_run"][:1]}) == "2.0 h, AMD EPYC"
+    two = {"per_run": [{"seed": 0, "wall_time": 7200.0, "cpu": "host vm, CPU not recorded"},
+                       {"seed": 1, "wall_time": float("nan"), "cpu": "AMD EPYC"}]}
+    assert _where(two) == "seed 0: 2.0 h, host vm, CPU not recorded; seed 1: ?, AMD EPYC"
+    one["per_run"][1]["wall_time"] = float("nan")  # a time missing: each seed's own, not a mean
+    assert _where(one) == "seed 0: 2.0 h, AMD EPYC; seed 1: ?, AMD EPYC"
