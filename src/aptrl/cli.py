@@ -360,8 +360,9 @@ def cmd_unpack(argv: list[str]) -> int:
 
     p = argparse.ArgumentParser(
         prog="aptrl unpack",
-        description="Extract an archive written by aptrl pack into INTO/RUN_NAME (which must not exist) and check "
-        "its newest checkpoint (sizes, SHA-256, a readable state); then aptrl resume or aptrl fork it there.",
+        description="Extract an archive written by aptrl pack into INTO/RUN_NAME (which must not exist), check "
+        "every checkpoint state it holds (sizes, SHA-256, a readable state) before putting the folder in place, "
+        "then aptrl resume or aptrl fork it there. A damaged archive leaves nothing behind.",
     )
     p.add_argument("archive", help="a .tar.xz written by aptrl pack")
     p.add_argument("--into", default=".", help="folder to extract into (default: the current one)")
