@@ -10,7 +10,8 @@
 # (efficiency_increment), plateau (gs:0,lf:plateau), gslong (gs:0,lf:45000), lfonly (r_LF
 # throughout), dinkel (gs:0,dinkelbach:30000: r_GS, then r_GS with its efficiency target moved
 # to the last test efficiency; ours, not the paper's). Default: the six runs of the two tasks,
-# then the five alternatives.
+# then the five alternatives (the three forks of GSLF seed 1, whose state before the switch is
+# kept; seed 0's was lost with its machine).
 # Watch it with `aptrl status "$RUNS"/p13-*` (progress, rate, time left, last test returns).
 # To stop cleanly: touch "$RUNS/STOP", then kill -INT the running `aptrl train`/`aptrl resume`
 # (it writes a checkpoint and marks the run interrupted); the script then stops too. A STOP
@@ -55,7 +56,7 @@ PY
 }
 runs=("$@")
 [ ${#runs[@]} -eq 0 ] && runs=(thrust-s0 gslf-s0 thrust-s1 gslf-s1 thrust-s2 gslf-s2
-                               effinc-s0 plateau-s0 gslong-s0 lfonly-s0 dinkel-s0)
+                               effinc-s0 plateau-s1 gslong-s1 lfonly-s0 dinkel-s1)
 for name in "${runs[@]}"; do
   dir=$RUNS/p13-$name
   task=${name%-s*}; seed=${name##*-s}
