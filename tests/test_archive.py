@@ -153,7 +153,8 @@ def test_damaged_and_foreign_archives_are_refused_and_leave_nothing(tmp_path):
 def _source(out: Path, interactions: int = 300, **extra: Any) -> Path:
     """ST on the toy propulsor with GSLF-like stages, an evaluation every 100 interactions, a
     state kept at 150 (a fork point), and a replay capacity of 60 transitions, so that the
-    oldest buffer segments are pruned while it runs."""
+    oldest buffer segments are usually pruned while it runs (pack, resume and fork then work
+    without them; test_a_run_whose_buffer_was_pruned_packs_what_its_state_reads makes sure)."""
     values: dict[str, Any] = {
         "env": "aptrl/ToyPropulsor-v0", "strategy": "st", "interactions": interactions,
         "reward": "thrust:0,lf:1000", "out": str(out), "progress": False,
@@ -168,11 +169,16 @@ def _source(out: Path, interactions: int = 300, **extra: Any) -> Path:
 
 def test_a_packed_run_resumes_and_forks_in_its_new_place(tmp_path):
     run = _source(tmp_path / "old" / "toy")
-    assert not (run / "checkpoints" / "buffer" / "seg-000000.npy").exists()  # pruned
+    # the archive holds exactly the segments its states read (with a capacity of 60, usually
+    # fewer than the run wrote: how many depends on when its checkpoints fell)
+    ck = Checkpointer(run / "checkpoints", capacity=60)
+    read = {seg["name"] for state in ck.states()[:1] for seg in ck.needed_segments(json.loads(
+        (state / "meta.json").read_text()))}
     assert main(["pack", str(run), "--out", str(tmp_path / "toy.tar.xz")]) == 0
     assert main(["unpack", str(tmp_path / "toy.tar.xz"), "--into", str(tmp_path / "new")]) == 0
     moved = tmp_path / "new" / "toy"
     assert not (moved / "workers.json").exists()
+    assert read <= {p.name for p in (moved / "checkpoints" / "buffer").glob("seg-*.npy")}
     kept = read_manifest(tmp_path / "toy.tar.xz")["kept_interactions"]
     assert len(kept) == 1 and kept[0] <= 150
     result = resume(moved, interactions=500)
