@@ -51,3 +51,21 @@ def test_cpu_generation_tells_masked_model_names_apart(tmp_path):
     arm.write_text("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd\nCPU part\t: 0xd0c\n")
     assert cpu_generation(str(arm)) == ""
     assert cpu_generation(str(tmp_path / "missing")) == ""
+
+
+def test_cpu_summary_names_model_generation_and_features_from_one_cpuinfo(tmp_path):
+    """The line printed beside every figure: model, family/model, cores, the features that
+    change speed; on aarch64 the model comes from the trailer's Hardware line."""
+    from aptrl.machine import cpu_model, cpu_summary, usable_cores
+
+    amd = tmp_path / "amd"
+    amd.write_text("processor\t: 0\ncpu family\t: 23\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n"
+                   "flags\t\t: fpu sse2 avx2 fma\n\nprocessor\t: 1\ncpu family\t: 23\nmodel\t\t: 1\n"
+                   "flags\t\t: fpu avx512f\n")
+    assert cpu_summary(str(amd)) == f"AMD EPYC (family 23 model 1), {usable_cores()} cores (avx2; no AVX-512/AMX)"
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nFeatures\t: fp asimd\n\nprocessor\t: 1\nFeatures\t: fp asimd\n\n"
+                   "Hardware\t: Neoverse board\n")
+    assert cpu_model(str(arm)) == "Neoverse board"
+    assert cpu_summary(str(arm)).endswith("cores (no AVX2/AVX-512/AMX)")
+    assert cpu_summary(str(tmp_path / "missing")).endswith("cores (features unknown)")

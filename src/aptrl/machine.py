@@ -15,50 +15,53 @@ from pathlib import Path
 SPEED_FLAGS = ("amx_bf16", "amx_tile", "avx512_bf16", "avx512f")
 
 
-def cpu_flags(path: str = "/proc/cpuinfo") -> frozenset[str]:
-    """CPU feature flags of the first processor in ``/proc/cpuinfo`` (empty where unreadable)."""
+def _first_processor(path: str) -> dict[str, str]:
+    """Each key of ``/proc/cpuinfo`` (in lower case) with its first value: the first
+    processor's, and the trailer's keys on aarch64 (``Hardware``); empty where unreadable.
+    One read serves every question about the CPU."""
     try:
         text = Path(path).read_text()
     except OSError:
-        return frozenset()
+        return {}
+    block: dict[str, str] = {}
     for line in text.splitlines():
         key, _, value = line.partition(":")
-        if key.strip().lower() in ("flags", "features"):  # x86 / aarch64
-            return frozenset(value.split())
-    return frozenset()
+        if key.strip():
+            block.setdefault(key.strip().lower(), value.strip())
+    return block
+
+
+def _flags(block: dict[str, str]) -> frozenset[str]:
+    return frozenset((block.get("flags") or block.get("features") or "").split())  # x86 / aarch64
+
+
+def _model(block: dict[str, str]) -> str:
+    for key in ("model name", "cpu model", "hardware"):
+        if block.get(key):
+            return block[key]
+    return platform.processor() or platform.machine()
+
+
+def _generation(block: dict[str, str]) -> str:
+    family, model = block.get("cpu family", ""), block.get("model", "")
+    return f"family {family} model {model}" if family and model.isdigit() else ""
+
+
+def cpu_flags(path: str = "/proc/cpuinfo") -> frozenset[str]:
+    """CPU feature flags of the first processor in ``/proc/cpuinfo`` (empty where unreadable)."""
+    return _flags(_first_processor(path))
 
 
 def cpu_model(path: str = "/proc/cpuinfo") -> str:
     """The CPU's model name (``/proc/cpuinfo``; elsewhere what :mod:`platform` knows)."""
-    try:
-        for line in Path(path).read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip().lower() in ("model name", "cpu model", "hardware"):
-                return value.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return _model(_first_processor(path))
 
 
 def cpu_generation(path: str = "/proc/cpuinfo") -> str:
     """x86 ``family F model M`` of the first processor ("" elsewhere): hypervisors often mask
     the model name (``AMD EPYC``, ``Intel(R) Xeon(R) Processor``), and family and model tell
     the generations apart (AMD family 23 model 1 is a first-generation EPYC, 25 a third)."""
-    try:
-        text = Path(path).read_text()
-    except OSError:
-        return ""
-    found: dict[str, str] = {}
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip().lower()
-        if key in ("cpu family", "model") and key not in found:
-            found[key] = value.strip()
-        if not line.strip() and found:  # the end of the first processor's block
-            break
-    if "cpu family" in found and found.get("model", "").isdigit():
-        return f"family {found['cpu family']} model {found['model']}"
-    return ""
+    return _generation(_first_processor(path))
 
 
 def usable_cores() -> int:
@@ -70,19 +73,20 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def cpu_summary() -> str:
+def cpu_summary(path: str = "/proc/cpuinfo") -> str:
     """One line to print beside a figure: model (with its x86 family and model number), usable
     cores and speed features, e.g. ``Intel(R) Xeon(R) Processor (family 6 model 143), 2 cores
     (amx_bf16, amx_tile, avx512_bf16, avx512f)`` or ``AMD EPYC (family 23 model 1), 2 cores
-    (avx2; no AVX-512/AMX)``."""
-    flags = cpu_flags()
+    (avx2; no AVX-512/AMX)``. Reads ``/proc/cpuinfo`` once."""
+    block = _first_processor(path)
+    flags = _flags(block)
     if not flags:
         features = "features unknown"
     else:
         features = ", ".join(f for f in SPEED_FLAGS if f in flags) or (
             "avx2; no AVX-512/AMX" if "avx2" in flags else "no AVX2/AVX-512/AMX")
-    generation = cpu_generation()
-    model = f"{cpu_model()} ({generation})" if generation else cpu_model()
+    generation, model = _generation(block), _model(block)
+    model = f"{model} ({generation})" if generation else model
     return f"{model}, {usable_cores()} cores ({features})"
 
 
