@@ -23,21 +23,9 @@ RUNS=${RUNS:-$here/runs/paper}
 mkdir -p "$here/carry"
 touch "$RUNS/STOP"
 published() { [ -d "$here/docs/results/$1" ]; }
-# the learner pid of a run running on this boot, or nothing
-live_pid() {
-  python3 - "$1/status.json" <<'PY'
-import json, sys
-from pathlib import Path
-try:
-    s = json.loads(Path(sys.argv[1]).read_text())
-    boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    pid = int(s["pid"]) if s.get("state") == "running" and s.get("boot_id") == boot else 0
-    if pid and b"aptrl" in Path(f"/proc/{pid}/cmdline").read_bytes():
-        print(pid)
-except (OSError, ValueError, KeyError, TypeError):
-    pass
-PY
-}
+# the learner pid of a run running on this machine now, or nothing (aptrl.training.rundir:
+# the pid is trusted only on the boot that wrote it and if it started before its status.json)
+live_pid() { python3 -m aptrl.training.rundir "$1" || true; }
 for dir in "$RUNS"/p13-*/; do
   dir=${dir%/}
   pid=$(live_pid "$dir")

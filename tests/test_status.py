@@ -72,6 +72,31 @@ def test_a_run_whose_learner_died_is_reported_lost(tmp_path):
     assert f"aptrl resume {run}" in format_status(s)
 
 
+def test_a_pid_the_kernel_gave_to_a_later_process_is_not_the_learner(tmp_path):
+    """A learner killed long ago whose pid now belongs to another process: that process
+    started after the status was written, so the run is lost, not running, and a script
+    asking `python -m aptrl.training.rundir` for the live pid gets none."""
+    if boot_id() is None:
+        pytest.skip("no boot id on this system: a pid cannot be trusted")
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        written = time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(time.time() - 3600))
+        run = _folder(tmp_path, {"state": "running", "time": written, "pid": other.pid, "boot_id": boot_id()})
+        s = run_status(run)
+        assert s.state == "lost" and s.alive is False
+        asked = subprocess.run([sys.executable, "-m", "aptrl.training.rundir", str(run)], capture_output=True, text=True)
+        assert (asked.returncode, asked.stdout) == (1, "")
+        now = time.strftime("%Y-%m-%dT%H:%M:%S%z")  # the same process, recorded after it started: alive
+        (run / "status.json").write_text(json.dumps({"state": "running", "time": now, "pid": other.pid,
+                                                     "boot_id": boot_id()}))
+        assert run_status(run).alive is True
+        asked = subprocess.run([sys.executable, "-m", "aptrl.training.rundir", str(run)], capture_output=True, text=True)
+        assert (asked.returncode, asked.stdout.strip()) == (0, str(other.pid))
+    finally:
+        other.kill()
+        other.wait()
+
+
 def test_a_pid_from_another_boot_is_not_trusted_and_silence_is_reported(tmp_path):
     run = _folder(tmp_path, {"state": "running", "pid": os.getpid(), "boot_id": "another-boot", "budget": 10_000})
     old = time.time() - 2 * STALE_AFTER_S

@@ -166,6 +166,19 @@ def alive(pid: int) -> bool:
         return False
 
 
+def started_at(pid: int) -> float | None:
+    """When process ``pid`` started, in seconds since the epoch (Linux: its start tick in
+    ``/proc/PID/stat`` after the boot time in ``/proc/stat``); None where unknown."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/stat") as f:
+            btime = next(int(line.split()[1]) for line in f if line.startswith("btime "))
+        return btime + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
+
+
 _fault_passes: dict[tuple[str, str], int] = {}
 
 

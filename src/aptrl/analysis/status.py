@@ -25,8 +25,7 @@ from typing import Any
 import numpy as np
 
 from aptrl.analysis.runs import load_run
-from aptrl.machine import boot_id
-from aptrl.processes import alive as pid_alive
+from aptrl.training.rundir import learner_alive
 
 RATE_WINDOW_S = 600.0  # the current rate: over the last ten minutes of run time
 STALE_AFTER_S = 600.0  # a "running" run with no metrics row for this long is suspect
@@ -128,9 +127,8 @@ def run_status(path: str | Path, now: float | None = None) -> RunStatus:
     alive: bool | None = None
     note = None
     if state == "running":
-        pid, boot = st.get("pid"), st.get("boot_id")
-        if pid is not None and boot is not None and boot == boot_id():
-            alive = pid_alive(int(pid))
+        pid = st.get("pid")
+        alive = learner_alive(st)
         if alive is False:
             state = "lost"
             note = (f"status.json says running, but its learner (pid {pid}) is gone: killed without a "

@@ -41,9 +41,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from aptrl.machine import boot_id
-from aptrl.processes import alive as pid_alive
 from aptrl.training.checkpointer import FORMAT, Checkpointer, CheckpointError
+from aptrl.training.rundir import live_learner
 
 ARCHIVE_FORMAT = 1
 """Version of the archive layout (``aptrl_archive`` in the manifest)."""
@@ -71,17 +70,11 @@ def _capacity(run: Path) -> int:
 
 def _still_running(run: Path) -> str | None:
     """Why ``run`` must not be packed now (its learner is alive on this machine), or None."""
-    try:
-        status = json.loads((run / "status.json").read_text())
-    except (OSError, ValueError):
+    pid = live_learner(run)
+    if pid is None:
         return None
-    if status.get("state") != "running":
-        return None
-    pid, boot = status.get("pid"), status.get("boot_id")
-    if pid is not None and boot is not None and boot == boot_id() and pid_alive(int(pid)):
-        return (f"{run} is running (learner pid {pid}); stop it first (kill -INT {pid} writes a final "
-                "checkpoint), then pack it")
-    return None
+    return (f"{run} is running (learner pid {pid}); stop it first (kill -INT {pid} writes a final "
+            "checkpoint), then pack it")
 
 
 def _check_state(checkpointer: Checkpointer, state: Path, meta: dict[str, Any]) -> None:

@@ -5,6 +5,9 @@ Layout (docs/design.md, "Run folders"): ``config.json`` (resolved config, packag
 time), ``status.json`` (running / finished / interrupted / failed), ``checkpoints/``,
 ``episodes/`` (test trajectories, ``.npz``), ``figures/``. Nothing in the folder refers to
 the machine it was made on except as information, so a copied folder reports the same.
+
+Usable as ``python -m aptrl.training.rundir RUN_DIR``: prints the pid of the run's learner if
+it runs on this machine (exit 0), nothing otherwise (exit 1), for shell scripts.
 """
 
 from __future__ import annotations
@@ -12,10 +15,54 @@ from __future__ import annotations
 import csv
 import json
 import time
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from aptrl.machine import boot_id
+from aptrl.processes import alive, started_at
 from aptrl.provenance import provenance
+
+#: seconds of slack between a learner's start and the status.json it wrote (whole seconds)
+_PID_SLACK_S = 2.0
+
+
+def learner_alive(status: dict[str, Any]) -> bool | None:
+    """Whether the learner that a run's ``status.json`` (as read) names as running still runs:
+    True; False when it is gone (killed without a final checkpoint: the run is lost); None
+    when that cannot be told here (the run is not marked running, or it was started on
+    another machine or boot, whose process ids mean nothing here).
+
+    A pid is trusted only on the boot that recorded it (``boot_id``), and only if that
+    process started before the status was written: a pid the kernel has since given to
+    another process is not the learner. ``aptrl status``, ``aptrl pack`` and
+    ``scripts/carry_runs.sh`` all ask here."""
+    if status.get("state") != "running":
+        return None
+    pid, boot = status.get("pid"), status.get("boot_id")
+    if pid is None or boot is None or boot != boot_id():
+        return None
+    try:
+        pid = int(pid)
+    except (TypeError, ValueError):
+        return None
+    if not alive(pid):
+        return False
+    began = started_at(pid)
+    try:
+        written = datetime.strptime(str(status["time"]), "%Y-%m-%dT%H:%M:%S%z").timestamp()
+    except (KeyError, ValueError):
+        return True
+    return began is None or began <= written + _PID_SLACK_S
+
+
+def live_learner(run: str | Path) -> int | None:
+    """The pid of ``run``'s learner if it runs on this machine now, else None."""
+    try:
+        status = json.loads((Path(run) / "status.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return int(status["pid"]) if learner_alive(status) else None
 
 
 class CsvLog:
@@ -83,3 +130,12 @@ class RunDir:
 
     def csv(self, name: str, columns: list[str]) -> CsvLog:
         return CsvLog(self.path / name, columns)
+
+
+if __name__ == "__main__":  # python -m aptrl.training.rundir RUN_DIR: the live learner's pid
+    import sys
+
+    found = live_learner(sys.argv[1]) if len(sys.argv) == 2 else None
+    if found is not None:
+        print(found)
+    sys.exit(0 if found is not None else 1)
