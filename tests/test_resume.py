@@ -180,6 +180,27 @@ def test_corrupt_newest_checkpoint_falls_back_to_the_previous(tmp_path):
         Checkpointer(tmp_path / "checkpoints", capacity=1000).load()
 
 
+def test_verify_checks_a_state_without_reading_it_and_names_what_is_wrong(tmp_path):
+    """Checkpointer.verify (what aptrl pack asks of each state): sizes and SHA-256 of the
+    state's files and of the segments it reads; a meta.json without its file list is a
+    CheckpointError naming the file, not a KeyError."""
+    ck = Checkpointer(tmp_path / "checkpoints", capacity=1000)
+    for i in range(2):
+        ck.save(_fake_state(i), {"interactions": 10 * (i + 1)}, _records(10, 10 * i))
+    newest, older = ck.states()
+    assert ck.verify(newest)["interactions"] == 20
+    seg = tmp_path / "checkpoints" / "buffer" / "seg-000001.npy"
+    seg.write_bytes(seg.read_bytes()[:-8] + b"\1" * 8)
+    with pytest.raises(CheckpointError, match="seg-000001.npy is corrupt"):
+        ck.verify(newest)
+    assert ck.verify(older)["interactions"] == 10  # it reads only the first segment
+    meta = json.loads((older / "meta.json").read_text())
+    del meta["files"]
+    (older / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="state-000001/meta.json lacks its file list"):
+        ck.verify(older)
+
+
 def test_segments_are_appended_and_pruned(tmp_path):
     ck = Checkpointer(tmp_path / "checkpoints", capacity=25)
     for i in range(6):

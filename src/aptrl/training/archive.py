@@ -41,7 +41,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from aptrl.training.checkpointer import FORMAT, Checkpointer, CheckpointError
+from aptrl.training.checkpointer import Checkpointer, CheckpointError
 from aptrl.training.rundir import live_learner
 
 ARCHIVE_FORMAT = 1
@@ -77,16 +77,6 @@ def _still_running(run: Path) -> str | None:
             "checkpoint), then pack it")
 
 
-def _check_state(checkpointer: Checkpointer, state: Path, meta: dict[str, Any]) -> None:
-    """The checks a load makes, without loading: format, files, the segments it reads."""
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {state} has format {meta.get('format')!r}; this version reads {FORMAT}")
-    for name, info in meta["files"].items():
-        Checkpointer._check(state / name, info)
-    for seg in checkpointer.needed_segments(meta):
-        Checkpointer._check(checkpointer.buffer_dir / seg["name"], seg)
-
-
 def resumable_states(checkpoints: Path, capacity: int) -> tuple[list[Path], list[str]]:
     """``(states, skipped)``: the newest state that passes its checks, then every kept one
     (fork points) that does; and why each state that would have been taken was not. Raises
@@ -103,8 +93,8 @@ def resumable_states(checkpoints: Path, capacity: int) -> tuple[list[Path], list
         if newest is not None and not meta.get("kept"):
             continue
         try:
-            _check_state(checkpointer, state, meta)
-        except (CheckpointError, KeyError) as exc:
+            checkpointer.verify(state)
+        except CheckpointError as exc:
             skipped.append(f"{state.name}{' (kept)' if meta.get('kept') else ''} at "
                            f"{meta.get('interactions', '?')} interactions: {exc}")
             continue

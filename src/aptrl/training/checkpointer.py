@@ -195,18 +195,31 @@ class Checkpointer:
             return state, meta, records
         raise CheckpointError("no usable checkpoint in " + str(self.dir) + ": " + "; ".join(self.errors))
 
-    def _load_one(self, path: Path) -> tuple[dict[str, Any], dict[str, Any], np.ndarray]:
+    def verify(self, path: Path) -> dict[str, Any]:
+        """The checks a load makes before reading anything, without reading the state: its
+        ``meta.json``, its format, and every file and buffer segment it needs against the
+        recorded size and SHA-256. Returns its meta; :class:`CheckpointError` names the first
+        failure. ``aptrl pack`` asks this of each state it takes."""
         meta_path = path / "meta.json"
         try:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError) as exc:
             raise CheckpointError(f"checkpoint file {meta_path} is missing, truncated or corrupt ({exc})") from exc
-        if meta.get("format") != FORMAT:
-            raise CheckpointError(
-                f"checkpoint {path} has format {meta.get('format')!r}; this version reads format {FORMAT}"
-            )
-        for name, info in meta["files"].items():
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            found = meta.get("format") if isinstance(meta, dict) else meta
+            raise CheckpointError(f"checkpoint {path} has format {found!r}; this version reads format {FORMAT}")
+        try:
+            files, segments = meta["files"].items(), self.needed_segments(meta)
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise CheckpointError(f"checkpoint file {meta_path} lacks its file list ({exc!r})") from exc
+        for name, info in files:
             self._check(path / name, info)
+        for seg in segments:
+            self._check(self.buffer_dir / seg["name"], seg)
+        return dict(meta)
+
+    def _load_one(self, path: Path) -> tuple[dict[str, Any], dict[str, Any], np.ndarray]:
+        meta = self.verify(path)
         try:
             state = torch.load(path / "state.pt", map_location="cpu", weights_only=True)
         except Exception as exc:  # the unpickler's errors have many types
@@ -214,7 +227,6 @@ class Checkpointer:
         parts: list[np.ndarray] = []
         for seg in self.needed_segments(meta):
             seg_path = self.buffer_dir / seg["name"]
-            self._check(seg_path, seg)
             part = np.load(seg_path, allow_pickle=False)
             if len(part) != seg["count"]:
                 raise CheckpointError(
