@@ -11,7 +11,8 @@
 #    docs/results/, and every GSLF run whose forks (plateau, gslong, dinkel of its seed) are
 #    not all published, since they fork from its kept state before the switch: its logs,
 #    episodes, newest good checkpoint state, kept states and the buffer segments they read,
-#    checked against their checksums (a fin-ray run at 25,000 interactions: about 25 MB);
+#    checked against their checksums (a fin-ray run at 25,000 interactions: about 25 MB); a
+#    published GSLF run with --kept-only (its kept states alone: what the forks need);
 # 3. remove the archives of carry/ that no run needs any more.
 # Commit carry/. On the next machine `RUNS=... bash scripts/paper_finray.sh NAME` unpacks an
 # archive it needs (a run, or a fork's source) and resumes.
@@ -56,8 +57,13 @@ for dir in "$RUNS"/p13-*/; do
   if [ -n "$(live_pid "$dir")" ]; then
     echo "carry_runs.sh: $name is still running: not packed" >&2; rc=1; continue
   fi
-  echo "$(date -u +%T) pack $name"
-  aptrl pack "$dir" --out "$here/carry/$name.tar.xz" || rc=1
+  if published "$name"; then  # kept only for its forks: their fork point, not the whole run
+    echo "$(date -u +%T) pack $name --kept-only (published; its forks are not)"
+    aptrl pack "$dir" --kept-only --out "$here/carry/$name.tar.xz" || rc=1
+  else
+    echo "$(date -u +%T) pack $name"
+    aptrl pack "$dir" --out "$here/carry/$name.tar.xz" || rc=1
+  fi
 done
 for archive in "$here"/carry/p13-*.tar.xz; do
   name=$(basename "$archive" .tar.xz)

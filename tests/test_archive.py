@@ -84,6 +84,36 @@ def test_pack_holds_the_newest_and_kept_states_and_their_segments_only(tmp_path)
         pack(run, run / "r1.tar.xz")
 
 
+def test_kept_only_packs_the_fork_points_and_its_unpacked_run_forks_but_does_not_resume(tmp_path):
+    """--kept-only: the kept state and the segments it reads, nothing newer; the unpacked run
+    refuses a resume (its end is not there), packs kept-only again, with one manifest."""
+    run = _fake_run(tmp_path / "runs" / "r1")
+    (run / "status.json").write_text(json.dumps({"state": "finished", "interactions": 60}))
+    archive = pack(run, tmp_path / "r1.tar.xz", kept_only=True)
+    m = read_manifest(archive)
+    assert (m["states"], m["kept_only"], m["kept_interactions"], m["end_interactions"]) == (
+        ["state-000002"], True, [20], 60)
+    with tarfile.open(archive) as tar:
+        names = {n for n in tar.getnames() if not n.endswith("/")}
+    assert sorted(n.split("/")[-1] for n in names if "/buffer/" in n) == ["seg-000000.npy", "seg-000001.npy"]
+    assert not any("state-000006" in n for n in names) and "r1/metrics.csv" in names
+    moved = unpack(archive, tmp_path / "elsewhere")
+    with pytest.raises(ValueError, match=r"packed with --kept-only.*at 20 interactions.*not its end \(60"):
+        resume(moved)
+    again = pack(moved, tmp_path / "again.tar.xz")  # a kept-only run stays one
+    with tarfile.open(again) as tar:
+        assert [n for n in tar.getnames() if n.endswith(MANIFEST)] == [f"r1/{MANIFEST}"]
+    m2 = read_manifest(again)
+    assert (m2["states"], m2["kept_only"], m2["end_interactions"]) == (["state-000002"], True, 60)
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "config.json").write_text(json.dumps({"config": {"buffer_size": 25}}))
+    Checkpointer(bare / "checkpoints", capacity=25).save({"w": torch.zeros(1)}, {"interactions": 5}, _records(5, 0))
+    with pytest.raises(ValueError, match="--kept-only has nothing to pack.*no usable kept checkpoint"):
+        pack(bare, tmp_path / "bare.tar.xz", kept_only=True)
+    assert not (tmp_path / "bare.tar.xz").exists()
+
+
 def test_a_corrupt_newest_state_packs_the_previous_one(tmp_path):
     run = _fake_run(tmp_path / "r2")
     newest = run / "checkpoints" / "state-000006" / "state.pt"
@@ -191,6 +221,15 @@ def test_a_packed_run_resumes_and_forks_in_its_new_place(tmp_path):
     state = read_manifest(tmp_path / "toy.tar.xz")["states"][1]
     forked = fork(moved, tmp_path / "new" / "fork", reward="thrust:0,lf:200", interactions=300, state=state)
     assert forked.interactions == 300
+    # a finished run carried for its forks alone: --kept-only, then a fork from its kept state
+    assert main(["pack", str(run), "--kept-only", "--out", str(tmp_path / "kept.tar.xz")]) == 0
+    m = read_manifest(tmp_path / "kept.tar.xz")
+    assert m["kept_only"] and m["states"] == [state] and m["end_interactions"] == 300
+    assert main(["unpack", str(tmp_path / "kept.tar.xz"), "--into", str(tmp_path / "kept")]) == 0
+    assert main(["resume", str(tmp_path / "kept" / "toy")]) == 2  # refused, by name
+    forked = fork(tmp_path / "kept" / "toy", tmp_path / "kept" / "fork", reward="thrust:0,lf:200",
+                  interactions=250, state=state)
+    assert forked.interactions == 250 and not (tmp_path / "kept" / "fork" / MANIFEST).exists()
 
 
 def test_a_run_whose_buffer_was_pruned_packs_what_its_state_reads(tmp_path):
@@ -271,3 +310,36 @@ def test_links_and_absolute_paths_in_an_archive_are_refused(tmp_path):
         with pytest.raises(ValueError, match="not a packed run"):
             unpack(forged, tmp_path / "out")
         assert not (tmp_path / "out" / "r7").exists()
+
+
+def test_carry_runs_packs_unpublished_runs_whole_and_a_published_gslf_run_kept_only(tmp_path):
+    """scripts/carry_runs.sh at the end of a session: an unpublished run is packed whole, a
+    published GSLF run whose forks are not published keeps only its fork point, and the
+    archive of a published run no fork needs is removed."""
+    import shutil
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    here = tmp_path / "repo"
+    (here / "scripts").mkdir(parents=True)
+    shutil.copy(repo / "scripts" / "carry_runs.sh", here / "scripts")
+    for name in ("p13-gslf-s1", "p13-thrust-s0"):
+        (here / "docs" / "results" / name).mkdir(parents=True)
+    (here / "carry").mkdir()
+    (here / "carry" / "p13-thrust-s0.tar.xz").write_bytes(b"old")
+    runs = tmp_path / "runs"
+    for name, state in (("p13-gslf-s1", "finished"), ("p13-thrust-s2", "interrupted")):
+        run = _fake_run(runs / name)
+        (run / "config.json").write_text(json.dumps({"config": {"buffer_size": 25}}))
+        (run / "status.json").write_text(json.dumps({"state": state, "interactions": 60}))
+    env = {**os.environ, "RUNS": str(runs), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    done = subprocess.run(["bash", str(here / "scripts" / "carry_runs.sh")], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (runs / "STOP").exists()
+    gslf = read_manifest(here / "carry" / "p13-gslf-s1.tar.xz")
+    assert gslf["kept_only"] and gslf["states"] == ["state-000002"]
+    thrust = read_manifest(here / "carry" / "p13-thrust-s2.tar.xz")
+    assert not thrust["kept_only"] and thrust["states"] == ["state-000006", "state-000002"]
+    assert not (here / "carry" / "p13-thrust-s0.tar.xz").exists()
+    assert "--kept-only (published; its forks are not)" in done.stdout

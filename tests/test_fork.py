@@ -10,10 +10,13 @@ import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+import torch
 
 from aptrl.config import from_dict
-from aptrl.training.checkpointer import CheckpointError
+from aptrl.training import fork as fork_module
+from aptrl.training.checkpointer import Checkpointer, CheckpointError
 from aptrl.training.config import TrainConfig
 from aptrl.training.fork import check_schedules_agree, fork
 from aptrl.training.trainer import train
@@ -115,6 +118,41 @@ def test_a_plateau_fork_sees_the_evaluations_before_it(source, tmp_path):
     with pytest.raises(ValueError, match=r"its thrust stage would have reached its plateau at evaluation \d+"):
         fork(source, dst, reward="thrust:0,lf:plateau", interactions=600)
     assert not dst.exists()
+
+
+def test_a_fork_copies_the_segments_its_state_reads_when_older_ones_were_pruned(tmp_path, monkeypatch):
+    """A source whose replay capacity (25) is below what it collected (60) has pruned its
+    oldest buffer segments, which its states still list: the fork copies the three a load
+    reads, and nothing fails on the pruned ones (the trainer is replaced by a stand-in)."""
+    src = tmp_path / "src"
+    values = {"env": "aptrl/ToyPropulsor-v0", "strategy": "st", "interactions": 100, "buffer_size": 25,
+              "out": str(src)}
+    src.mkdir()
+    (src / "config.json").write_text(json.dumps({"kind": "train", "config": values}))
+    (src / "metrics.csv").write_text("wall_time,interactions\n1.0,60\n")
+    ck = Checkpointer(src / "checkpoints", capacity=25)
+    for i in range(6):
+        records = np.zeros(10, dtype=[("wall_time", np.float64)])
+        records["wall_time"] = 10 * i + np.arange(10)
+        ck.save({"w": torch.full((2,), float(i))}, {"interactions": 10 * (i + 1), "updates": i, "wall_time": i},
+                records)
+    buffer = src / "checkpoints" / "buffer"
+    assert not (buffer / "seg-000000.npy").exists()  # pruned
+
+    class Stand:
+        def __init__(self, cfg, resume):
+            self.cfg = cfg
+
+        def run(self):
+            return self.cfg
+
+    monkeypatch.setattr(fork_module, "Trainer", Stand)
+    cfg = fork(src, tmp_path / "fork", interactions=200)
+    assert cfg.interactions == 200
+    copied = sorted(q.name for q in (tmp_path / "fork" / "checkpoints" / "buffer").glob("seg-*.npy"))
+    assert copied == ["seg-000003.npy", "seg-000004.npy", "seg-000005.npy"]
+    _, meta, records = Checkpointer(tmp_path / "fork" / "checkpoints", capacity=25).load()
+    assert meta["interactions"] == 60 and records["wall_time"].tolist() == list(range(35, 60))
 
 
 def test_schedules_agree_up_to_the_fork_point():

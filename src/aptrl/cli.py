@@ -344,12 +344,17 @@ def cmd_pack(argv: list[str]) -> int:
     p.add_argument("--out", help="the archive (default: RUN_DIR.tar.xz beside the folder)")
     p.add_argument("--preset", type=int, default=6, choices=range(10), metavar="0-9",
                    help="xz preset (default 6)")
+    p.add_argument("--kept-only", action="store_true",
+                   help="only the kept states and their buffer segments, for forks of a finished run (about half "
+                   "the size); a run unpacked from such an archive can be forked, not resumed")
     args = p.parse_args(argv)
-    out = pack(args.run, args.out, args.preset)
+    out = pack(args.run, args.out, args.preset, kept_only=args.kept_only)
     m = read_manifest(out)
-    kept = f", kept at {', '.join(map(str, m['kept_interactions']))}" if m["kept_interactions"] else ""
+    kept = ", ".join(map(str, m["kept_interactions"]))
+    where = (f"kept only, at {kept} interactions; the run ended at {m['end_interactions']}" if m.get("kept_only")
+             else f"newest at {m['interactions']} interactions" + (f", kept at {kept}" if kept else ""))
     print(f"{out}: {out.stat().st_size / 2**20:.1f} MiB; states {', '.join(m['states']) or 'none'} "
-          f"(newest at {m['interactions']} interactions{kept}), {m['segments']} buffer segments")
+          f"({where}), {m['segments']} buffer segments")
     for why in m["skipped"]:
         print(f"aptrl pack: warning: left out {why}", file=sys.stderr)
     return 0

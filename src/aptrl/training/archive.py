@@ -24,6 +24,12 @@ packed state back through :class:`.Checkpointer` (the checks a resume makes), an
 renames it into place: a damaged archive or an interrupted unpack leaves nothing that a
 later resume could mistake for the run.
 
+``pack(..., kept_only=True)`` (``aptrl pack --kept-only``) takes the kept states alone: a
+finished run that later runs fork from (a GSLF run's state before its switch) moves at about
+half the size of the whole. Its end is not in the archive, so :func:`refuse_kept_only`
+stops ``aptrl resume`` of it (it would train again from the kept state over logs that
+record the end); ``aptrl fork`` from a kept state works as on the original.
+
 A running run is refused: stop it first (SIGINT or SIGTERM writes a final checkpoint, so no
 transition is lost); a run killed without one (``aptrl status``: lost) packs from its newest
 checkpoint, as a resume would.
@@ -68,6 +74,14 @@ def _capacity(run: Path) -> int:
         return 1 << 62
 
 
+def _end_interactions(run: Path) -> int | None:
+    """The interactions a stopped run reached (its status.json; None if it records none)."""
+    try:
+        return int(json.loads((run / "status.json").read_text())["interactions"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _still_running(run: Path) -> str | None:
     """Why ``run`` must not be packed now (its learner is alive on this machine), or None."""
     pid = live_learner(run)
@@ -77,10 +91,11 @@ def _still_running(run: Path) -> str | None:
             "checkpoint), then pack it")
 
 
-def resumable_states(checkpoints: Path, capacity: int) -> tuple[list[Path], list[str]]:
+def resumable_states(checkpoints: Path, capacity: int, kept_only: bool = False) -> tuple[list[Path], list[str]]:
     """``(states, skipped)``: the newest state that passes its checks, then every kept one
-    (fork points) that does; and why each state that would have been taken was not. Raises
-    :class:`CheckpointError` naming each failure when no state passes."""
+    (fork points) that does (with ``kept_only``, the kept ones alone, newest first); and why
+    each state that would have been taken was not. Raises :class:`CheckpointError` naming
+    each failure when no state passes."""
     checkpointer = Checkpointer(checkpoints, capacity)
     skipped: list[str] = []
     newest: Path | None = None
@@ -88,9 +103,10 @@ def resumable_states(checkpoints: Path, capacity: int) -> tuple[list[Path], list
     for state in checkpointer.states():
         meta = _meta(state)
         if meta is None:
-            skipped.append(f"{state / 'meta.json'} is missing, truncated or corrupt")
+            if not kept_only:
+                skipped.append(f"{state / 'meta.json'} is missing, truncated or corrupt")
             continue
-        if newest is not None and not meta.get("kept"):
+        if (newest is not None or kept_only) and not meta.get("kept"):
             continue
         try:
             checkpointer.verify(state)
@@ -103,15 +119,39 @@ def resumable_states(checkpoints: Path, capacity: int) -> tuple[list[Path], list
         else:
             kept.append(state)
     if newest is None:
-        raise CheckpointError(f"no usable checkpoint in {checkpoints}"
+        what = "kept checkpoint (--checkpoint-keep)" if kept_only else "checkpoint"
+        raise CheckpointError(f"no usable {what} in {checkpoints}"
                               + (": " + "; ".join(skipped) if skipped else " (no state directory)"))
     return [newest, *kept], skipped
 
 
-def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6) -> Path:
+def _own_manifest(run: Path) -> dict[str, Any]:
+    """The manifest a run folder kept from the archive it was unpacked from ({} if none)."""
+    try:
+        found = json.loads((run / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return {}
+    return found if isinstance(found, dict) else {}
+
+
+def refuse_kept_only(run: str | Path) -> None:
+    """ValueError if ``run`` was unpacked from a ``--kept-only`` archive: it holds the kept
+    states, not the end its logs record, and resuming would train again from a kept state."""
+    manifest = _own_manifest(Path(run))
+    if manifest.get("kept_only"):
+        at = ", ".join(map(str, manifest.get("kept_interactions") or [manifest.get("interactions")]))
+        raise ValueError(f"{run} was packed with --kept-only: it holds its kept checkpoint states (at {at} "
+                         f"interactions), not its end ({manifest.get('end_interactions', '?')} interactions), so "
+                         "it cannot be resumed; fork from a kept state (aptrl fork RUN --state state-N --out NEW), "
+                         "or pack and unpack the whole run to resume it")
+
+
+def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6, kept_only: bool = False) -> Path:
     """Write ``run_dir`` (stopped) as ``out`` (default ``RUN_DIR.tar.xz`` beside it): its logs and
     episodes, its newest good checkpoint state, its kept states and the buffer segments they
-    read. A run without checkpoints packs its logs alone (a resume then starts it again)."""
+    read. A run without checkpoints packs its logs alone (a resume then starts it again).
+    With ``kept_only`` only the kept states and their segments (for forks; see the module);
+    a run unpacked from such an archive packs so again."""
     run = Path(run_dir).resolve()
     if not (run / "config.json").is_file():
         raise FileNotFoundError(f"{run} is not a run folder (no config.json)")
@@ -124,12 +164,21 @@ def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6) ->
     if out.is_dir():
         raise ValueError(f"the archive {out} is a folder; give a file name (RUN.tar.xz)")
     checkpoints = run / "checkpoints"
+    earlier = _own_manifest(run)
+    kept_only = kept_only or bool(earlier.get("kept_only"))
+    if kept_only and not (checkpoints.is_dir() and any(checkpoints.glob("state-[0-9]*"))):
+        raise ValueError(f"{run} has no checkpoint states, so none kept: --kept-only has nothing to pack")
     states: list[Path] = []
     skipped: list[str] = []
     segments: list[str] = []
     if checkpoints.is_dir() and any(checkpoints.glob("state-[0-9]*")):
         checkpointer = Checkpointer(checkpoints, _capacity(run))
-        states, skipped = resumable_states(checkpoints, checkpointer.capacity)
+        try:
+            states, skipped = resumable_states(checkpoints, checkpointer.capacity, kept_only)
+        except CheckpointError as exc:
+            if not kept_only:
+                raise
+            raise ValueError(f"{run}: --kept-only has nothing to pack ({exc}); pack the whole run") from exc
         names: set[str] = set()
         for state in states:
             names.update(seg["name"] for seg in checkpointer.needed_segments(_meta(state) or {}))
@@ -142,7 +191,9 @@ def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6) ->
         "packed": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "states": [s.name for s in states],
         "interactions": int(metas[0].get("interactions", 0)) if metas else None,
-        "kept_interactions": [int(m.get("interactions", 0)) for m in metas[1:]],
+        "kept_interactions": [int(m.get("interactions", 0)) for m in (metas if kept_only else metas[1:])],
+        "kept_only": kept_only,
+        "end_interactions": earlier.get("end_interactions", _end_interactions(run)),
         "segments": len(segments),
         "skipped": skipped,
     }
@@ -152,7 +203,7 @@ def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6) ->
         with tarfile.open(tmp, "w:xz", preset=preset) as tar:
             for path in sorted(run.rglob("*")):
                 rel = path.relative_to(run)
-                if rel.parts[0] == "checkpoints" or (len(rel.parts) == 1 and rel.name in LEFT_BEHIND):
+                if rel.parts[0] == "checkpoints" or (len(rel.parts) == 1 and rel.name in (*LEFT_BEHIND, MANIFEST)):
                     continue
                 if path.is_file() and not path.is_symlink():  # links would not unpack (see unpack)
                     tar.add(path, arcname=str(Path(run.name) / rel), recursive=False)

@@ -38,7 +38,7 @@ from aptrl.training.trainer import Trainer, continued_values
 
 # What a fork leaves behind of its source: the checkpoints are copied state by state, and
 # the rest describes the source's processes and state, not the fork's.
-_NOT_COPIED = ("checkpoints", "workers.json", "status.json", "tensorboard")
+_NOT_COPIED = ("checkpoints", "workers.json", "status.json", "tensorboard", "ARCHIVE.json")  # the last: aptrl unpack's manifest
 
 
 def _begun(schedule: RewardSchedule, interactions: int) -> list[tuple[str, int]]:

@@ -206,6 +206,9 @@ def resume(run_dir: str | Path, interactions: int | None = None, time_limit: flo
     logs are appended to."""
     import json
 
+    from aptrl.training.archive import refuse_kept_only
+
+    refuse_kept_only(run_dir)
     meta = json.loads((Path(run_dir) / "config.json").read_text())
     cfg = from_dict(TrainConfig, continued_values(meta["config"], run_dir, interactions, time_limit))
     return Trainer(cfg, resume=True).run()
