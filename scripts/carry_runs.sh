@@ -26,15 +26,18 @@ touch "$RUNS/STOP"
 published() { [ -d "$here/docs/results/$1" ]; }
 # the learner pid of a run running on this machine now, or nothing (aptrl.training.rundir:
 # the pid is trusted only on the boot that wrote it and if it started before its status.json)
-live_pid() { python3 -m aptrl.training.rundir "$1" || true; }
+live_pid() {
+  python3 -m aptrl.training.rundir "$1" ||
+    { echo "carry_runs.sh: cannot ask whether $1 runs (python3 -m aptrl.training.rundir failed): nothing stopped or packed" >&2; exit 2; }
+}
 for dir in "$RUNS"/p13-*/; do
   dir=${dir%/}
-  pid=$(live_pid "$dir")
+  pid=$(live_pid "$dir") || exit 2
   [ -n "$pid" ] || continue
   echo "$(date -u +%T) stop $(basename "$dir") (learner pid $pid)"
   kill -INT "$pid"
-  for _ in $(seq 600); do [ -n "$(live_pid "$dir")" ] || break; sleep 1; done
-  [ -z "$(live_pid "$dir")" ] || echo "carry_runs.sh: $(basename "$dir"): pid $pid still running after 10 min" >&2
+  for _ in $(seq 300); do [ -n "$(live_pid "$dir")" ] || break; sleep 1; done  # a check takes about 1 s
+  [ -z "$(live_pid "$dir")" ] || echo "carry_runs.sh: $(basename "$dir"): pid $pid still running after 300 checks (about 8 min)" >&2
 done
 needed() {  # does another machine still need run folder $1?
   local name seed
@@ -42,6 +45,8 @@ needed() {  # does another machine still need run folder $1?
   published "$name" || return 0
   case $name in
     p13-gslf-s*)
+      # a folder here without a kept state has no fork point to carry (seed 0's went with its machine)
+      [ -d "$1/checkpoints" ] && ! grep -qs '"kept": *true' "$1"/checkpoints/state-*/meta.json && return 1
       seed=${name##*-s}
       for fork in plateau gslong dinkel; do published "p13-$fork-s$seed" || return 0; done ;;
   esac
@@ -54,7 +59,7 @@ for dir in "$RUNS"/p13-*/; do
   name=$(basename "$dir")
   needed "$dir" || continue
   keep+=("$name.tar.xz")
-  if [ -n "$(live_pid "$dir")" ]; then
+  if [ -n "$(live_pid "$dir" || echo "?")" ]; then
     echo "carry_runs.sh: $name is still running: not packed" >&2; rc=1; continue
   fi
   if published "$name"; then  # kept only for its forks: their fork point, not the whole run

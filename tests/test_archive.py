@@ -84,9 +84,10 @@ def test_pack_holds_the_newest_and_kept_states_and_their_segments_only(tmp_path)
         pack(run, run / "r1.tar.xz")
 
 
-def test_kept_only_packs_the_fork_points_and_its_unpacked_run_forks_but_does_not_resume(tmp_path):
+def test_kept_only_packs_the_fork_points_and_its_unpacked_run_refuses_a_resume(tmp_path):
     """--kept-only: the kept state and the segments it reads, nothing newer; the unpacked run
-    refuses a resume (its end is not there), packs kept-only again, with one manifest."""
+    refuses a resume (its end is not there), packs kept-only again, with one manifest. The
+    fork from such a folder is in test_a_packed_run_resumes_and_forks_in_its_new_place."""
     run = _fake_run(tmp_path / "runs" / "r1")
     (run / "status.json").write_text(json.dumps({"state": "finished", "interactions": 60}))
     archive = pack(run, tmp_path / "r1.tar.xz", kept_only=True)
@@ -109,7 +110,7 @@ def test_kept_only_packs_the_fork_points_and_its_unpacked_run_forks_but_does_not
     bare.mkdir()
     (bare / "config.json").write_text(json.dumps({"config": {"buffer_size": 25}}))
     Checkpointer(bare / "checkpoints", capacity=25).save({"w": torch.zeros(1)}, {"interactions": 5}, _records(5, 0))
-    with pytest.raises(ValueError, match="--kept-only has nothing to pack.*no usable kept checkpoint"):
+    with pytest.raises(ValueError, match=r"--kept-only has nothing to pack.*no usable kept checkpoint.*none of its 1 states is kept"):
         pack(bare, tmp_path / "bare.tar.xz", kept_only=True)
     assert not (tmp_path / "bare.tar.xz").exists()
 
@@ -329,10 +330,13 @@ def test_carry_runs_packs_unpublished_runs_whole_and_a_published_gslf_run_kept_o
     (here / "carry").mkdir()
     (here / "carry" / "p13-thrust-s0.tar.xz").write_bytes(b"old")
     runs = tmp_path / "runs"
-    for name, state in (("p13-gslf-s1", "finished"), ("p13-thrust-s2", "interrupted")):
+    for name, state in (("p13-gslf-s1", "finished"), ("p13-thrust-s2", "interrupted"), ("p13-gslf-s0", "finished")):
         run = _fake_run(runs / name)
         (run / "config.json").write_text(json.dumps({"config": {"buffer_size": 25}}))
         (run / "status.json").write_text(json.dumps({"state": state, "interactions": 60}))
+    (here / "docs" / "results" / "p13-gslf-s0").mkdir()  # published, forks not, and no fork point left:
+    for meta in (runs / "p13-gslf-s0" / "checkpoints").glob("state-*/meta.json"):  # nothing to carry
+        meta.write_text(meta.read_text().replace('"kept": true', '"kept": false'))
     env = {**os.environ, "RUNS": str(runs), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     done = subprocess.run(["bash", str(here / "scripts" / "carry_runs.sh")], env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -342,4 +346,12 @@ def test_carry_runs_packs_unpublished_runs_whole_and_a_published_gslf_run_kept_o
     thrust = read_manifest(here / "carry" / "p13-thrust-s2.tar.xz")
     assert not thrust["kept_only"] and thrust["states"] == ["state-000006", "state-000002"]
     assert not (here / "carry" / "p13-thrust-s0.tar.xz").exists()
+    assert not (here / "carry" / "p13-gslf-s0.tar.xz").exists()
     assert "--kept-only (published; its forks are not)" in done.stdout
+    # an interpreter that cannot answer whether a run is live stops the script, by name
+    broken = {**env, "PATH": f"{tmp_path / 'bin'}{os.pathsep}{env['PATH']}"}
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "python3").write_text("#!/bin/sh\nexit 1\n")
+    (tmp_path / "bin" / "python3").chmod(0o755)
+    done = subprocess.run(["bash", str(here / "scripts" / "carry_runs.sh")], env=broken, capture_output=True, text=True)
+    assert done.returncode == 2 and "cannot ask whether" in done.stderr

@@ -180,7 +180,7 @@ def test_corrupt_newest_checkpoint_falls_back_to_the_previous(tmp_path):
         Checkpointer(tmp_path / "checkpoints", capacity=1000).load()
 
 
-def test_verify_checks_a_state_without_reading_it_and_names_what_is_wrong(tmp_path):
+def test_verify_checks_a_state_without_reading_it_and_names_what_is_wrong(tmp_path, monkeypatch):
     """Checkpointer.verify (what aptrl pack asks of each state): sizes and SHA-256 of the
     state's files and of the segments it reads; a meta.json without its file list is a
     CheckpointError naming the file, not a KeyError."""
@@ -188,7 +188,9 @@ def test_verify_checks_a_state_without_reading_it_and_names_what_is_wrong(tmp_pa
     for i in range(2):
         ck.save(_fake_state(i), {"interactions": 10 * (i + 1)}, _records(10, 10 * i))
     newest, older = ck.states()
-    assert ck.verify(newest)["interactions"] == 20
+    with monkeypatch.context() as m:  # nothing is unpickled
+        m.setattr(torch, "load", lambda *a, **k: pytest.fail("verify read state.pt"))
+        assert ck.verify(newest)["interactions"] == 20
     seg = tmp_path / "checkpoints" / "buffer" / "seg-000001.npy"
     seg.write_bytes(seg.read_bytes()[:-8] + b"\1" * 8)
     with pytest.raises(CheckpointError, match="seg-000001.npy is corrupt"):
@@ -197,7 +199,7 @@ def test_verify_checks_a_state_without_reading_it_and_names_what_is_wrong(tmp_pa
     meta = json.loads((older / "meta.json").read_text())
     del meta["files"]
     (older / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="state-000001/meta.json lacks its file list"):
+    with pytest.raises(CheckpointError, match="state-000001/meta.json is incomplete.*'files'"):
         ck.verify(older)
 
 

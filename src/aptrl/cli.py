@@ -351,7 +351,8 @@ def cmd_pack(argv: list[str]) -> int:
     out = pack(args.run, args.out, args.preset, kept_only=args.kept_only)
     m = read_manifest(out)
     kept = ", ".join(map(str, m["kept_interactions"]))
-    where = (f"kept only, at {kept} interactions; the run ended at {m['end_interactions']}" if m.get("kept_only")
+    end = m.get("end_interactions")
+    where = (f"kept only, at {kept} interactions; the run ended at {'?' if end is None else end}" if m.get("kept_only")
              else f"newest at {m['interactions']} interactions" + (f", kept at {kept}" if kept else ""))
     print(f"{out}: {out.stat().st_size / 2**20:.1f} MiB; states {', '.join(m['states']) or 'none'} "
           f"({where}), {m['segments']} buffer segments")
@@ -361,7 +362,7 @@ def cmd_pack(argv: list[str]) -> int:
 
 
 def cmd_unpack(argv: list[str]) -> int:
-    from aptrl.training.archive import unpack
+    from aptrl.training.archive import read_manifest, unpack
 
     p = argparse.ArgumentParser(
         prog="aptrl unpack",
@@ -373,7 +374,12 @@ def cmd_unpack(argv: list[str]) -> int:
     p.add_argument("--into", default=".", help="folder to extract into (default: the current one)")
     args = p.parse_args(argv)
     run = unpack(args.archive, args.into)
-    print(f"{run}: unpacked; continue it with `aptrl resume {run}`")
+    m = read_manifest(args.archive)
+    if m.get("kept_only"):
+        print(f"{run}: unpacked, its kept states only ({', '.join(m['states'])}): fork from one with `aptrl fork "
+              f"{run} --state {m['states'][0]} --out NEW --reward ...`; it cannot be resumed")
+    else:
+        print(f"{run}: unpacked; continue it with `aptrl resume {run}`")
     return 0
 
 

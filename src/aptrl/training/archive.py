@@ -102,9 +102,8 @@ def resumable_states(checkpoints: Path, capacity: int, kept_only: bool = False) 
     kept: list[Path] = []
     for state in checkpointer.states():
         meta = _meta(state)
-        if meta is None:
-            if not kept_only:
-                skipped.append(f"{state / 'meta.json'} is missing, truncated or corrupt")
+        if meta is None:  # it may have been a kept one: say so in either mode
+            skipped.append(f"{state / 'meta.json'} is missing, truncated or corrupt")
             continue
         if (newest is not None or kept_only) and not meta.get("kept"):
             continue
@@ -120,8 +119,10 @@ def resumable_states(checkpoints: Path, capacity: int, kept_only: bool = False) 
             kept.append(state)
     if newest is None:
         what = "kept checkpoint (--checkpoint-keep)" if kept_only else "checkpoint"
+        n = len(checkpointer.states())
+        why = ("no state directory" if not n else f"none of its {n} states is kept" if kept_only else "")
         raise CheckpointError(f"no usable {what} in {checkpoints}"
-                              + (": " + "; ".join(skipped) if skipped else " (no state directory)"))
+                              + (": " + "; ".join(skipped) if skipped else f" ({why})"))
     return [newest, *kept], skipped
 
 
@@ -193,7 +194,7 @@ def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6, ke
         "interactions": int(metas[0].get("interactions", 0)) if metas else None,
         "kept_interactions": [int(m.get("interactions", 0)) for m in (metas if kept_only else metas[1:])],
         "kept_only": kept_only,
-        "end_interactions": earlier.get("end_interactions", _end_interactions(run)),
+        "end_interactions": _end_interactions(run),  # status.json travels, so this stays true
         "segments": len(segments),
         "skipped": skipped,
     }

@@ -209,13 +209,13 @@ class Checkpointer:
             found = meta.get("format") if isinstance(meta, dict) else meta
             raise CheckpointError(f"checkpoint {path} has format {found!r}; this version reads format {FORMAT}")
         try:
-            files, segments = meta["files"].items(), self.needed_segments(meta)
-        except (KeyError, TypeError, AttributeError) as exc:
-            raise CheckpointError(f"checkpoint file {meta_path} lacks its file list ({exc!r})") from exc
-        for name, info in files:
-            self._check(path / name, info)
-        for seg in segments:
-            self._check(self.buffer_dir / seg["name"], seg)
+            for name, info in meta["files"].items():
+                self._check(path / name, info)
+            for seg in self.needed_segments(meta):
+                self._check(self.buffer_dir / seg["name"], seg)
+        except (KeyError, TypeError, AttributeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint file {meta_path} is incomplete: its file or segment list lacks "
+                                  f"{exc!r}") from exc
         return dict(meta)
 
     def _load_one(self, path: Path) -> tuple[dict[str, Any], dict[str, Any], np.ndarray]:

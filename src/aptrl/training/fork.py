@@ -31,6 +31,7 @@ from pathlib import Path
 from aptrl.config import from_dict
 from aptrl.envs.rewards import NEVER, RewardSchedule
 from aptrl.provenance import provenance
+from aptrl.training.archive import MANIFEST
 from aptrl.training.checkpointer import Checkpointer
 from aptrl.training.config import TrainConfig
 from aptrl.training.runner import TrainResult
@@ -38,7 +39,7 @@ from aptrl.training.trainer import Trainer, continued_values
 
 # What a fork leaves behind of its source: the checkpoints are copied state by state, and
 # the rest describes the source's processes and state, not the fork's.
-_NOT_COPIED = ("checkpoints", "workers.json", "status.json", "tensorboard", "ARCHIVE.json")  # the last: aptrl unpack's manifest
+_NOT_COPIED = ("checkpoints", "workers.json", "status.json", "tensorboard", MANIFEST)  # MANIFEST: aptrl unpack's
 
 
 def _begun(schedule: RewardSchedule, interactions: int) -> list[tuple[str, int]]:

@@ -7,7 +7,8 @@ time), ``status.json`` (running / finished / interrupted / failed), ``checkpoint
 the machine it was made on except as information, so a copied folder reports the same.
 
 Usable as ``python -m aptrl.training.rundir RUN_DIR``: prints the pid of the run's learner if
-it runs on this machine (exit 0), nothing otherwise (exit 1), for shell scripts.
+it runs on this machine, nothing otherwise, and exits 0 either way, so that a script can
+tell an answer from a failure (an interpreter without this package, a wrong argument).
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ from aptrl.machine import boot_id
 from aptrl.processes import alive, started_at
 from aptrl.provenance import provenance
 
-#: seconds of slack between a learner's start and the status.json it wrote (whole seconds)
-_PID_SLACK_S = 2.0
+#: seconds by which a learner's start may seem to follow the status.json it wrote (whole-second
+#: stamps, a clock stepped forward): a pid reused within a minute of the status is implausible
+_PID_SLACK_S = 60.0
 
 
 def learner_alive(status: dict[str, Any]) -> bool | None:
@@ -61,6 +63,8 @@ def live_learner(run: str | Path) -> int | None:
     try:
         status = json.loads((Path(run) / "status.json").read_text())
     except (OSError, ValueError):
+        return None
+    if not isinstance(status, dict):
         return None
     return int(status["pid"]) if learner_alive(status) else None
 
@@ -132,10 +136,11 @@ class RunDir:
         return CsvLog(self.path / name, columns)
 
 
-if __name__ == "__main__":  # python -m aptrl.training.rundir RUN_DIR: the live learner's pid
+if __name__ == "__main__":  # python -m aptrl.training.rundir RUN_DIR: the live learner's pid, or nothing
     import sys
 
-    found = live_learner(sys.argv[1]) if len(sys.argv) == 2 else None
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m aptrl.training.rundir RUN_DIR (prints its live learner's pid, or nothing)")
+    found = live_learner(sys.argv[1])
     if found is not None:
         print(found)
-    sys.exit(0 if found is not None else 1)
