@@ -110,7 +110,8 @@ def test_kept_only_packs_the_fork_points_and_its_unpacked_run_refuses_a_resume(t
     bare.mkdir()
     (bare / "config.json").write_text(json.dumps({"config": {"buffer_size": 25}}))
     Checkpointer(bare / "checkpoints", capacity=25).save({"w": torch.zeros(1)}, {"interactions": 5}, _records(5, 0))
-    with pytest.raises(ValueError, match=r"--kept-only has nothing to pack.*no usable kept checkpoint.*none of its 1 states is kept"):
+    nothing = r"--kept-only has nothing to pack.*no usable kept checkpoint.*none of its 1 states is kept"
+    with pytest.raises(ValueError, match=nothing):
         pack(bare, tmp_path / "bare.tar.xz", kept_only=True)
     assert not (tmp_path / "bare.tar.xz").exists()
 

@@ -84,13 +84,15 @@ def test_a_pid_the_kernel_gave_to_a_later_process_is_not_the_learner(tmp_path):
         run = _folder(tmp_path, {"state": "running", "time": written, "pid": other.pid, "boot_id": boot_id()})
         s = run_status(run)
         assert s.state == "lost" and s.alive is False
-        asked = subprocess.run([sys.executable, "-m", "aptrl.training.rundir", str(run)], capture_output=True, text=True)
+        asked = subprocess.run([sys.executable, "-m", "aptrl.training.rundir", str(run)],
+                               capture_output=True, text=True)
         assert (asked.returncode, asked.stdout) == (0, "")  # an answer: none
         now = time.strftime("%Y-%m-%dT%H:%M:%S%z")  # the same process, recorded after it started: alive
         (run / "status.json").write_text(json.dumps({"state": "running", "time": now, "pid": other.pid,
                                                      "boot_id": boot_id()}))
         assert run_status(run).alive is True
-        asked = subprocess.run([sys.executable, "-m", "aptrl.training.rundir", str(run)], capture_output=True, text=True)
+        asked = subprocess.run([sys.executable, "-m", "aptrl.training.rundir", str(run)],
+                               capture_output=True, text=True)
         assert (asked.returncode, asked.stdout.strip()) == (0, str(other.pid))
     finally:
         other.kill()
