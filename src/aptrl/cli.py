@@ -345,8 +345,8 @@ def cmd_pack(argv: list[str]) -> int:
     p.add_argument("--preset", type=int, default=6, choices=range(10), metavar="0-9",
                    help="xz preset (default 6)")
     p.add_argument("--kept-only", action="store_true",
-                   help="only the kept states and their buffer segments, for forks of a finished run (about half "
-                   "the size); a run unpacked from such an archive can be forked, not resumed")
+                   help="only the kept states and their buffer segments, for forks of a finished run (the newer "
+                   "states and segments stay behind); a run unpacked from such an archive can be forked, not resumed")
     args = p.parse_args(argv)
     out = pack(args.run, args.out, args.preset, kept_only=args.kept_only)
     m = read_manifest(out)

@@ -25,8 +25,8 @@ renames it into place: a damaged archive or an interrupted unpack leaves nothing
 later resume could mistake for the run.
 
 ``pack(..., kept_only=True)`` (``aptrl pack --kept-only``) takes the kept states alone: a
-finished run that later runs fork from (a GSLF run's state before its switch) moves at about
-half the size of the whole. Its end is not in the archive, so :func:`refuse_kept_only`
+finished run that later runs fork from (a GSLF run's state before its switch) moves without
+its newer states and segments. Its end is not in the archive, so :func:`refuse_kept_only`
 stops ``aptrl resume`` of it (it would train again from the kept state over logs that
 record the end); ``aptrl fork`` from a kept state works as on the original.
 
