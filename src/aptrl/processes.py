@@ -4,8 +4,12 @@ baseline cases)."""
 from __future__ import annotations
 
 import contextlib
+import json as _json
 import os
 from collections.abc import Iterator
+from datetime import datetime
+from pathlib import Path as _Path
+from typing import Any as _Any
 
 # Libraries read these at import: a worker must use one thread, or N workers and the
 # learner fight over the cores.
@@ -203,3 +207,50 @@ def fault_point(spec: str | None, point: str, sig: int) -> None:
     os.write(fd, str(os.getpid()).encode())
     os.close(fd)
     os.kill(os.getpid(), sig)
+
+
+#: seconds by which a learner's start may seem to follow the status.json it wrote (whole-second
+#: stamps, a clock stepped forward): a pid reused within a minute of the status is implausible
+_PID_SLACK_S = 60.0
+
+
+def learner_alive(status: dict[str, _Any]) -> bool | None:
+    """Whether the learner that a run's ``status.json`` (as read) names as running still runs:
+    True; False when it is gone (killed without a final checkpoint: the run is lost); None
+    when that cannot be told here (the run is not marked running, or it was started on
+    another machine or boot, whose process ids mean nothing here).
+
+    A pid is trusted only on the boot that recorded it (``boot_id``), and only if that
+    process started before the status was written: a pid the kernel has since given to
+    another process is not the learner. ``aptrl status``, ``aptrl pack`` and
+    ``scripts/carry_runs.sh`` (through ``python -m aptrl.training.rundir``) all ask here."""
+    if status.get("state") != "running":
+        return None
+    pid, boot = status.get("pid"), status.get("boot_id")
+    from aptrl.machine import boot_id
+
+    if pid is None or boot is None or boot != boot_id():
+        return None
+    try:
+        pid = int(pid)
+    except (TypeError, ValueError):
+        return None
+    if not alive(pid):
+        return False
+    began = started_at(pid)
+    try:
+        written = datetime.strptime(str(status["time"]), "%Y-%m-%dT%H:%M:%S%z").timestamp()
+    except (KeyError, ValueError):
+        return True
+    return began is None or began <= written + _PID_SLACK_S
+
+
+def live_learner(run: str | _Path) -> int | None:
+    """The pid of ``run``'s learner if it runs on this machine now, else None."""
+    try:
+        status = _json.loads((_Path(run) / "status.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(status, dict):
+        return None
+    return int(status["pid"]) if learner_alive(status) else None

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from aptrl.analysis.runs import load_run
-from aptrl.training.rundir import learner_alive
+from aptrl.processes import learner_alive
 
 RATE_WINDOW_S = 600.0  # the current rate: over the last ten minutes of run time
 STALE_AFTER_S = 600.0  # a "running" run with no metrics row for this long is suspect

@@ -16,57 +16,11 @@ from __future__ import annotations
 import csv
 import json
 import time
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from aptrl.machine import boot_id
-from aptrl.processes import alive, started_at
+from aptrl.processes import learner_alive, live_learner  # noqa: F401  (python -m aptrl.training.rundir)
 from aptrl.provenance import provenance
-
-#: seconds by which a learner's start may seem to follow the status.json it wrote (whole-second
-#: stamps, a clock stepped forward): a pid reused within a minute of the status is implausible
-_PID_SLACK_S = 60.0
-
-
-def learner_alive(status: dict[str, Any]) -> bool | None:
-    """Whether the learner that a run's ``status.json`` (as read) names as running still runs:
-    True; False when it is gone (killed without a final checkpoint: the run is lost); None
-    when that cannot be told here (the run is not marked running, or it was started on
-    another machine or boot, whose process ids mean nothing here).
-
-    A pid is trusted only on the boot that recorded it (``boot_id``), and only if that
-    process started before the status was written: a pid the kernel has since given to
-    another process is not the learner. ``aptrl status``, ``aptrl pack`` and
-    ``scripts/carry_runs.sh`` all ask here."""
-    if status.get("state") != "running":
-        return None
-    pid, boot = status.get("pid"), status.get("boot_id")
-    if pid is None or boot is None or boot != boot_id():
-        return None
-    try:
-        pid = int(pid)
-    except (TypeError, ValueError):
-        return None
-    if not alive(pid):
-        return False
-    began = started_at(pid)
-    try:
-        written = datetime.strptime(str(status["time"]), "%Y-%m-%dT%H:%M:%S%z").timestamp()
-    except (KeyError, ValueError):
-        return True
-    return began is None or began <= written + _PID_SLACK_S
-
-
-def live_learner(run: str | Path) -> int | None:
-    """The pid of ``run``'s learner if it runs on this machine now, else None."""
-    try:
-        status = json.loads((Path(run) / "status.json").read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(status, dict):
-        return None
-    return int(status["pid"]) if learner_alive(status) else None
 
 
 class CsvLog:
