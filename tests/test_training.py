@@ -287,7 +287,7 @@ def test_time_limit_stops_a_run_normally(tmp_path, strategy):
 
     from aptrl.training.trainer import resume
 
-    limit = 10.0  # counts the workers' start-up (seconds on a loaded machine)
+    limit = 30.0  # counts the workers' start-up (over 10 s on a loaded 2-core EPYC: CI saw 0 interactions)
     cfg = config(tmp_path, strategy=strategy, interactions=10**9, time_limit=limit, step_cost=0.01,
                  eval={"every": 0, "episodes": 1})
     result = Trainer(cfg).run()
@@ -295,7 +295,7 @@ def test_time_limit_stops_a_run_normally(tmp_path, strategy):
     assert limit <= result.wall_time < limit + 30.0
     status = json.loads((Path(result.run_dir) / "status.json").read_text())
     assert status["state"] == "finished" and status["stopped_by"] == "time_limit"
-    assert "time limit of 10 s reached" in (Path(result.run_dir) / "events.log").read_text()
+    assert "time limit of 30 s reached" in (Path(result.run_dir) / "events.log").read_text()
     assert len(read_csv(Path(result.run_dir) / "eval.csv")) == 1  # the final policy is evaluated
     if strategy == "apt":  # resuming: the limit is a total, the earlier time counts
         later = resume(result.run_dir, time_limit=result.wall_time + 8.0)
