@@ -4,12 +4,14 @@ baseline cases)."""
 from __future__ import annotations
 
 import contextlib
-import json as _json
+import json
 import os
 from collections.abc import Iterator
 from datetime import datetime
-from pathlib import Path as _Path
-from typing import Any as _Any
+from pathlib import Path
+from typing import Any
+
+from aptrl.machine import boot_id
 
 # Libraries read these at import: a worker must use one thread, or N workers and the
 # learner fight over the cores.
@@ -214,7 +216,7 @@ def fault_point(spec: str | None, point: str, sig: int) -> None:
 _PID_SLACK_S = 60.0
 
 
-def learner_alive(status: dict[str, _Any]) -> bool | None:
+def learner_alive(status: dict[str, Any]) -> bool | None:
     """Whether the learner that a run's ``status.json`` (as read) names as running still runs:
     True; False when it is gone (killed without a final checkpoint: the run is lost); None
     when that cannot be told here (the run is not marked running, or it was started on
@@ -227,8 +229,6 @@ def learner_alive(status: dict[str, _Any]) -> bool | None:
     if status.get("state") != "running":
         return None
     pid, boot = status.get("pid"), status.get("boot_id")
-    from aptrl.machine import boot_id
-
     if pid is None or boot is None or boot != boot_id():
         return None
     try:
@@ -245,10 +245,10 @@ def learner_alive(status: dict[str, _Any]) -> bool | None:
     return began is None or began <= written + _PID_SLACK_S
 
 
-def live_learner(run: str | _Path) -> int | None:
+def live_learner(run: str | Path) -> int | None:
     """The pid of ``run``'s learner if it runs on this machine now, else None."""
     try:
-        status = _json.loads((_Path(run) / "status.json").read_text())
+        status = json.loads((Path(run) / "status.json").read_text())
     except (OSError, ValueError):
         return None
     if not isinstance(status, dict):

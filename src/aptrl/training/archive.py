@@ -47,8 +47,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from aptrl.processes import live_learner
 from aptrl.training.checkpointer import Checkpointer, CheckpointError
-from aptrl.training.rundir import live_learner
 
 ARCHIVE_FORMAT = 1
 """Version of the archive layout (``aptrl_archive`` in the manifest)."""
@@ -167,12 +167,13 @@ def pack(run_dir: str | Path, out: str | Path | None = None, preset: int = 6, ke
     checkpoints = run / "checkpoints"
     earlier = _own_manifest(run)
     kept_only = kept_only or bool(earlier.get("kept_only"))
-    if kept_only and not (checkpoints.is_dir() and any(checkpoints.glob("state-[0-9]*"))):
+    has_states = checkpoints.is_dir() and any(checkpoints.glob("state-[0-9]*"))
+    if kept_only and not has_states:
         raise ValueError(f"{run} has no checkpoint states, so none kept: --kept-only has nothing to pack")
     states: list[Path] = []
     skipped: list[str] = []
     segments: list[str] = []
-    if checkpoints.is_dir() and any(checkpoints.glob("state-[0-9]*")):
+    if has_states:
         checkpointer = Checkpointer(checkpoints, _capacity(run))
         try:
             states, skipped = resumable_states(checkpoints, checkpointer.capacity, kept_only)
