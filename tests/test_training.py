@@ -298,8 +298,16 @@ def test_time_limit_stops_a_run_normally(tmp_path, strategy):
     assert "time limit of 30 s reached" in (Path(result.run_dir) / "events.log").read_text()
     assert len(read_csv(Path(result.run_dir) / "eval.csv")) == 1  # the final policy is evaluated
     if strategy == "apt":  # resuming: the limit is a total, the earlier time counts
-        later = resume(result.run_dir, time_limit=result.wall_time + 8.0)
-        assert later.interactions > result.interactions and later.wall_time >= result.wall_time + 8.0
+        # The resumed segment's start-up is inside its budget too: on the loaded EPYC in CI an
+        # 8 s extra went entirely on it (0 new interactions), so only the clock is asserted here;
+        # that a resume goes on adding interactions is test_resume_continues_counters_and_logs.
+        extra = 20.0
+        later = resume(result.run_dir, time_limit=result.wall_time + extra)
+        assert later.interactions >= result.interactions
+        # a clock started afresh would run the whole limit again (another 50 s or more)
+        assert result.wall_time + extra <= later.wall_time < result.wall_time + extra + 25.0
+        status = json.loads((Path(result.run_dir) / "status.json").read_text())
+        assert status["state"] == "finished" and status["stopped_by"] == "time_limit"
 
 
 def test_negative_time_limit_is_rejected(tmp_path):
