@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import multiprocessing as mp
 import os
+import sys
 from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
@@ -38,16 +40,48 @@ def single_threaded_children() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def die_with_parent(parent_pid: int) -> None:
-    """Make this child process end when its parent dies, however the parent dies.
+# What every worker and evaluator imports: the fork server imports it once (torch above all).
+CHILD_PRELOAD = ("aptrl.agents", "aptrl.training.worker", "aptrl.training.evaluator")
 
-    Linux: the kernel sends SIGKILL to this process when the thread that started it ends
-    (``prctl(PR_SET_PDEATHSIG)``); a parent that died before the call is caught by the
-    pid check after it. Elsewhere the children's own parent-pid watchdogs remain.
+
+def child_context() -> mp.context.BaseContext:
+    """The multiprocessing context of a run's children: ``forkserver`` where the platform has
+    it (Linux, macOS), ``spawn`` elsewhere.
+
+    With ``spawn`` each child is a new interpreter that imports torch again: 4.6 s of CPU on
+    a 2-core EPYC, for every worker, the evaluator, and every replacement of one. The fork
+    server imports :data:`CHILD_PRELOAD` once and forks each child from that state
+    (``benchmarks/child_start.py``). It forks from a clean state: one thread, no torch op
+    run, no CUDA context, nothing of the learner's. What spawn passed along and a fork of an
+    older server would not have, the child is given by :func:`child_main`: the parent's
+    environment variables and ``sys.path`` as they are at the child's start. A preloaded
+    module must therefore not keep a value it read from the environment at import (the one
+    that does, the transport's test hook, is read again at a worker's start).
+    """
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(list(CHILD_PRELOAD))  # no effect once this process's server runs
+    return ctx
+
+
+def die_with_parent(parent_pid: int, parent_start: int | None) -> None:
+    """Make this child process end when the run's main process dies, however it dies.
+
+    Linux: the kernel sends SIGKILL to this process when the thread that forked it ends
+    (``prctl(PR_SET_PDEATHSIG)``). That parent is the main process under ``spawn``, and the
+    fork server under ``forkserver``. The server exits when the write end of its "alive"
+    pipe is closed in every process that holds it; multiprocessing hands that end to each
+    child it forks, so a child that kept it would keep the server, and with it itself, alive
+    after a SIGKILLed main process. The child closes it here, and the server then ends with
+    the main process and the signal follows. A main process that died before the call is
+    caught by the check after it (``parent_start``, the kernel's start tick of
+    ``parent_pid``, tells it from a later process with the same pid). Elsewhere the
+    children's own parent-pid watchdogs remain.
     """
     import ctypes
     import signal
-    import sys
+    from multiprocessing import forkserver
 
     if sys.platform.startswith("linux"):
         try:
@@ -55,19 +89,31 @@ def die_with_parent(parent_pid: int) -> None:
             libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
         except (OSError, AttributeError):  # no prctl (an unusual libc): the watchdogs remain
             pass
-    if os.getppid() != parent_pid:
+    server = getattr(forkserver, "_forkserver", None)
+    alive_w = getattr(server, "_forkserver_alive_fd", None)
+    if alive_w is not None:  # forked by the fork server: let it end with the main process
+        with contextlib.suppress(OSError):
+            os.close(alive_w)
+        server._forkserver_alive_fd = None  # a grandchild would start a server of its own
+    if os.getppid() == 1 or (parent_start is not None and _start_time(parent_pid) != parent_start):
         os._exit(0)
 
 
-def child_main(parent_pid: int, target: str, payload: bytes, light_args: tuple) -> None:
-    """Entry point of the run's child processes (started with ``spawn``).
+def child_main(parent: tuple[int, int | None], env: dict[str, str], path: list[str], target: str,
+               payload: bytes, light_args: tuple) -> None:
+    """Entry point of the run's child processes (started in :func:`child_context`).
 
     The parent-death signal is set before anything heavy is imported: the arguments that
     import torch and the simulators travel as ``payload`` (pickled by the parent, loaded
     here afterwards), so a child whose parent dies during its start-up still ends within a
     fraction of a second. ``light_args`` (shared-memory objects, queues) are passed as usual.
+    ``env`` and ``path`` are the parent's ``os.environ`` and ``sys.path`` at the start: a
+    fork server holds those of its own start, which may be older.
     """
-    die_with_parent(parent_pid)
+    die_with_parent(*parent)
+    os.environ.clear()
+    os.environ.update(env)
+    sys.path[:] = path
     import importlib
     import pickle
 
@@ -82,10 +128,12 @@ def start_child(ctx: object, target: str, heavy_args: tuple, light_args: tuple, 
     import pickle
 
     payload = pickle.dumps(heavy_args)
-    proc = ctx.Process(  # type: ignore[attr-defined]
-        target=child_main, args=(os.getpid(), target, payload, light_args), name=name, daemon=True
-    )
-    with single_threaded_children():
+    with single_threaded_children():  # the child's environment, and a fork server's first
+        parent = (os.getpid(), _start_time(os.getpid()))
+        proc = ctx.Process(  # type: ignore[attr-defined]
+            target=child_main, args=(parent, dict(os.environ), list(sys.path), target, payload, light_args),
+            name=name, daemon=True,
+        )
         proc.start()
     return proc
 
@@ -126,7 +174,6 @@ def reap_after(parent_pid: int, interval: float = 0.5) -> None:
     agents are re-parented to init when a SIGKILLed driver takes its raylet along)."""
     import select
     import signal
-    import sys
 
     seen: dict[int, int] = {}
     me = os.getpid()
@@ -155,7 +202,6 @@ def start_reaper() -> object:
     parent's death as the end of its stdin, and then outlives it by the time it takes to kill;
     writing ``q`` to its stdin ends it without killing anything."""
     import subprocess
-    import sys
 
     if not sys.platform.startswith("linux"):
         return None

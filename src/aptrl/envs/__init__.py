@@ -1,6 +1,6 @@
 """Gymnasium environments wrapping the solvers in :mod:`aptrl.solvers`.
 
-Entry points are strings, so processes started with ``spawn`` find the environments
+Entry points are strings, so new worker processes (forked or spawned) find the environments
 by id after ``import aptrl`` without importing the solvers up front.
 """
 

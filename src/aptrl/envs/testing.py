@@ -1,6 +1,6 @@
 """Environments that misbehave on purpose, to test fault handling end to end.
 
-They are registered ids (``aptrl/Faulty-v0``) so worker processes started with ``spawn``
+They are registered ids (``aptrl/Faulty-v0``) so worker processes (forked or spawned)
 can build them like any user environment.
 """
 

@@ -41,8 +41,16 @@ from aptrl.processes import fault_point
 # ``APTRL_TEST_PAUSE=point:N:marker`` stops this process (SIGSTOP) the N-th time it passes
 # ``point`` (``push``: a row written, its head not yet published; ``weights``: a weight copy
 # taken, not yet validated), so that a test can SIGKILL a worker from outside at exactly that
-# point (aptrl.processes.fault_point). Read once: the hot paths test a constant.
+# point (aptrl.processes.fault_point). Read once per process, at import and again by
+# read_test_pause() at a worker's start (a fork server imported this module with its own
+# environment): the hot paths test a constant.
 _PAUSE = os.environ.get("APTRL_TEST_PAUSE") or None
+
+
+def read_test_pause() -> None:
+    """Read ``APTRL_TEST_PAUSE`` from this process's environment again."""
+    global _PAUSE
+    _PAUSE = os.environ.get("APTRL_TEST_PAUSE") or None
 
 
 class RowLayout:

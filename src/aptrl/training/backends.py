@@ -12,15 +12,13 @@ do not change.
 from __future__ import annotations
 
 import collections
-import multiprocessing as mp
-import os
 import signal
 import time
 from typing import Any
 
 import numpy as np
 
-from aptrl.processes import start_child
+from aptrl.processes import child_context, start_child
 from aptrl.replay.buffer import transition_dtype
 from aptrl.replay.transport import MessageRing, PauseFlag, StopFlag, TransitionRing, WeightBoard
 from aptrl.training.worker import (
@@ -141,11 +139,12 @@ class WorkerBackend:
 
 
 class LocalBackend(WorkerBackend):
-    """Worker processes on this machine (``spawn``), shared-memory rings and weight board."""
+    """Worker processes on this machine (:func:`~aptrl.processes.child_context`), shared-memory
+    rings and weight board."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.ctx = mp.get_context("spawn")
+        self.ctx = child_context()
         self.rings = [TransitionRing(self.ctx, self.dtype, self.ring_capacity) for _ in range(self.n_workers)]
         self.weights = WeightBoard(self.ctx, self.n_params)
         self.stop_event = StopFlag(self.ctx)
@@ -174,7 +173,7 @@ class LocalBackend(WorkerBackend):
             pause=None if self.lockstep else self.pause_flag,
         )
         self.procs[k] = start_child(
-            self.ctx, "aptrl.training.worker:worker_main", (self._setup(k),), (channels, os.getpid()),
+            self.ctx, "aptrl.training.worker:worker_main", (self._setup(k),), (channels,),
             name=f"aptrl-worker-{k}",
         )
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import queue
 import signal
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from aptrl.envs.spec import EnvSpec
+from aptrl.processes import child_context, start_child
 from aptrl.training.worker import EnvInfo, scale_action
 
 
@@ -206,7 +206,7 @@ class Evaluator:
     def __init__(self, setup: EvalSetup, max_restarts: int = 10) -> None:
         self.setup = setup
         self.max_restarts = int(max_restarts)
-        self.ctx = mp.get_context("spawn")
+        self.ctx = child_context()
         self.busy = False
         self.running: EvalRequest | None = None
         self.waiting: EvalRequest | None = None
@@ -216,8 +216,6 @@ class Evaluator:
         self._start()
 
     def _start(self) -> None:
-        from aptrl.processes import start_child
-
         # new queues each time: a process killed while it read or wrote a message leaves
         # a queue that cannot be trusted
         self.requests = self.ctx.Queue()

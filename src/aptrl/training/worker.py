@@ -263,7 +263,8 @@ class EnvWorker:
         self.episode_return = 0.0
 
     def run(self, parent_pid: int | None = None) -> None:
-        """Step until told to stop (or the parent process is gone).
+        """Step until told to stop, or until ``parent_pid`` (the process that forked this
+        one: the learner's, or the fork server that ends with it) is no longer our parent.
 
         The stop flag, the parent check and the telemetry heartbeat cost microseconds;
         they run at most once per millisecond, not once per step of a cheap env.
@@ -312,7 +313,7 @@ class EnvWorker:
         self.stats[STAT_HEARTBEAT] = time.time()
 
 
-def worker_main(setup: WorkerSetup, channels: WorkerChannels, parent_pid: int) -> None:
+def worker_main(setup: WorkerSetup, channels: WorkerChannels) -> None:
     """Process entry point of a worker."""
     # Ctrl-C reaches the whole process group; only the learner handles it, then stops us
     # through the stop event, so no worker dies halfway through writing a record.
@@ -320,9 +321,13 @@ def worker_main(setup: WorkerSetup, channels: WorkerChannels, parent_pid: int) -
     # started by aptrl.processes.child_main: it dies with the learner, however the learner dies
     import torch
 
+    from aptrl.replay.transport import read_test_pause
+
+    read_test_pause()  # this process's environment, not the fork server's
     torch.set_num_threads(1)
     try:
-        EnvWorker(setup, channels).run(parent_pid)
+        # the process that forked us: the learner's, or the fork server that dies with it
+        EnvWorker(setup, channels).run(os.getppid())
     except Exception:  # a crash outside env.step (e.g. env construction): report, then die
         try:
             tb = traceback.format_exc(limit=8)
