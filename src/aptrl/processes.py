@@ -89,7 +89,7 @@ def die_with_parent(parent_pid: int, parent_start: int | None) -> None:
             libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
         except (OSError, AttributeError):  # no prctl (an unusual libc): the watchdogs remain
             pass
-    server = getattr(forkserver, "_forkserver", None)
+    server: Any = getattr(forkserver, "_forkserver", None)  # the module's instance (private API)
     alive_w = getattr(server, "_forkserver_alive_fd", None)
     if alive_w is not None:  # forked by the fork server: let it end with the main process
         with contextlib.suppress(OSError):
