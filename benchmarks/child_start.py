@@ -18,7 +18,7 @@ import argparse
 import multiprocessing as mp
 import time
 
-from aptrl.processes import start_child
+from aptrl.processes import child_context, start_child
 from harness import machine, write
 
 
@@ -57,11 +57,8 @@ def main() -> None:
     for method in ("spawn", "forkserver"):
         if method not in mp.get_all_start_methods():
             continue
-        ctx = mp.get_context(method)
-        if method == "forkserver":
-            from aptrl.processes import CHILD_PRELOAD
-
-            ctx.set_forkserver_preload(list(CHILD_PRELOAD))
+        # the fork server as the training backends get it (its preload included)
+        ctx = child_context() if method == "forkserver" else mp.get_context(method)
         times = time_children(ctx, args.children)
         for k, t in enumerate(times):
             rows.append({"start_method": method, "child": k, "seconds_to_ready": round(t, 4)})
