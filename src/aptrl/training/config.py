@@ -229,7 +229,8 @@ class TrainConfig:
     """Torch threads of the learner process; workers always use one thread. 0 (default): the
     usable cores that the stepping workers and a running evaluation leave, at least 1, followed
     while training runs (APT workers paused by the rate limiter and ST/SPT workers waiting for
-    their next step do not count)."""
+    their next step do not count); more than one only while measured faster than one (another
+    job on the machine may take the free cores: aptrl.training.threads)."""
     ring_capacity: int = 4096
     """Transitions each worker's shared-memory ring holds before the worker must wait for a drain."""
     backend: str = "local"

@@ -29,6 +29,7 @@ from aptrl.replay.buffer import ReplayBuffer
 from aptrl.replay.prefetch import BatchPrefetcher, DirectSampler, batch_source
 from aptrl.training.config import TrainConfig
 from aptrl.training.limiter import RateLimiter, UTDLimiter
+from aptrl.training.threads import ThreadChooser
 from aptrl.training.worker import EnvInfo
 
 
@@ -72,6 +73,9 @@ class Learner:
         self.unflushed: list[np.ndarray] = []
         self.on_ingest: Callable[[int], None] | None = None  # the progress bar
         self.after_step: Callable[[], None] | None = None  # the runner's pacing of the workers
+        # the thread count measured (a CPU learner whose threads follow the free cores)
+        measured = cfg.learner_threads == 0 and self.agent.device.type == "cpu"
+        self.thread_chooser = ThreadChooser(log=lambda msg: self.log(msg)) if measured else None
 
     # ------------------------------------------------------------------ rewards (GSLF)
     def _init_rewards(self) -> None:
@@ -269,6 +273,8 @@ class Learner:
 
     def update(self, n: int) -> None:
         """``n`` gradient steps, publishing weights every ``publish_every`` (APT)."""
+        chooser = self.thread_chooser
+        epoch = chooser.epoch if chooser is not None else 0
         t0 = time.perf_counter()
         for _ in range(n):
             self.agent.step(self.batches.next())  # no host synchronisation per update
@@ -279,7 +285,10 @@ class Learner:
                 self.publish()
         if n > 0:  # the stage cannot change within one call
             self.trained_stage = self.stage_name()
-        self.busy += time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
+        self.busy += seconds
+        if chooser is not None:  # a CPU learner: its steps ran synchronously
+            chooser.record(epoch, n, seconds)
 
     @property
     def last_agent_metrics(self) -> dict[str, float]:
@@ -405,7 +414,9 @@ def learner_threads(requested: int, running_workers: int, evaluating: bool = Tru
     on an oversubscribed machine. So the count follows the other processes: a paused APT
     worker, or an ST/SPT worker waiting for its next permit while the learner updates, does
     not count; the evaluator counts from the request the runner sends it to the result it
-    gets back (:meth:`Runner.fit_threads`)."""
+    gets back (:meth:`Runner.fit_threads`). Other jobs on the machine are not seen here:
+    the learner's :class:`~aptrl.training.threads.ThreadChooser` keeps more than one thread
+    only while it measures them faster."""
     from aptrl.machine import usable_cores
 
     if requested > 0:

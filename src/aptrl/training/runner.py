@@ -240,9 +240,11 @@ class Runner:
 
     def fit_threads(self) -> None:
         """Give the learner the cores the workers and the evaluator leave it now
-        (:func:`learner_threads`; a no-op when the count is unchanged)."""
-        threads = learner_threads(self.cfg.learner_threads, self.running_workers(), self.evaluator.busy)
-        self.learner.agent.set_threads(threads)
+        (:func:`learner_threads`), or one thread where its chooser measured more to be slower
+        (:class:`~aptrl.training.threads.ThreadChooser`); a no-op when the count is unchanged."""
+        free = learner_threads(self.cfg.learner_threads, self.running_workers(), self.evaluator.busy)
+        chooser = self.learner.thread_chooser
+        self.learner.agent.set_threads(free if chooser is None else chooser.choose(free))
 
     def write_metrics(self) -> None:
         self.telemetry.write_metrics(
