@@ -93,6 +93,25 @@ def test_a_fork_from_a_kept_checkpoint_before_a_stage_switch(source, tmp_path):
     # the one at 200 tests weights of the thrust stage (asked for as r_LF began), then r_LF's
     assert [r["stage"] for r in evals[2:]] == ["lf", "lf"] and evals[0]["stage"] == "thrust"
     assert json.loads((dst / "config.json").read_text())["forked_from"]["state"] == kept.group(1)
+    # its events.log is the source's as of the state, then the fork's own: none of the source's
+    # later events (its own run to 300) are in the fork's history
+    size = json.loads((src / "checkpoints" / kept.group(1) / "meta.json").read_text())["telemetry"]["events_bytes"]
+    source_log, fork_log = (src / "events.log").read_bytes(), (dst / "events.log").read_bytes()
+    assert 0 < size < len(source_log) and fork_log.startswith(source_log[:size])
+    assert b"forked from" in fork_log[size:].split(b"\n", 1)[0]
+    assert source_log[size:] not in fork_log
+
+
+def test_events_of_a_checkpoint_that_did_not_record_the_log_size_end_at_its_kept_line():
+    """Checkpoints written before they recorded events.log's size: the fork's copy is cut after
+    the line that kept the state as a fork point (the campaign's GSLF seed-1 state at 29,502)."""
+    log = ("[aptrl 0.0s] training\n"
+           "[aptrl 6938.5s] kept checkpoint state-000059 at 29502 interactions (53885 updates): a fork point\n"
+           "[aptrl 6991.7s] reward stage 1: lf from 30000 interactions\n")
+    cut = fork_module.events_before(log, "state-000059", None)
+    assert cut.endswith("a fork point\n") and "reward stage 1" not in cut
+    assert fork_module.events_before(log, "state-000042", None) == log  # no such line: all of it
+    assert fork_module.events_before(log, "state-000059", 22) == "[aptrl 0.0s] training\n"
 
 
 def test_a_fork_whose_schedule_would_not_have_made_the_history_is_refused(source, tmp_path):

@@ -18,7 +18,8 @@ naming the stage.
 
 The fork's ``config.json`` records where it came from (``forked_from``: the source folder,
 the state, its interaction and update counts, the source's reward and budget); its
-``events.log`` says so in its first new line. The source is not changed.
+``events.log`` is the source's as of the checkpoint, and says so in its first new line. The
+source is not changed.
 """
 
 from __future__ import annotations
@@ -60,6 +61,21 @@ def check_schedules_agree(source_spec: str, fork_spec: str, interactions: int, f
             f"reward {fork_spec!r} does not describe the history of the source run before its checkpoint at "
             f"{interactions} interactions: the source ran {text(ran)}, this reward would have run {text(planned)}; "
             "fork from a state before the stages differ")
+
+
+def events_before(text: str, name: str, size: int | None) -> str:
+    """The source's ``events.log`` as it was at its checkpoint ``name``: the events after it
+    (a reward stage that began later, an interruption) are not the fork's history. That is
+    the log's first ``size`` bytes, which a checkpoint records; one that does not (written
+    before it did) is cut after the line that kept it as a fork point, if there is one."""
+    if size is not None:
+        return text.encode()[: int(size)].decode(errors="ignore")
+    marker = f"kept checkpoint {name} at"
+    lines = text.splitlines(keepends=True)
+    for i, line in enumerate(lines):
+        if marker in line:
+            return "".join(lines[: i + 1])
+    return text
 
 
 def fork(source: str | Path, out: str | Path, reward: str | None = None, interactions: int | None = None,
@@ -117,7 +133,10 @@ def fork(source: str | Path, out: str | Path, reward: str | None = None, interac
     record = {"kind": saved.get("kind", "train"), "config": {**saved["config"], **values}, **provenance(),
               "forked_from": origin}
     (tmp / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
-    with (tmp / "events.log").open("a") as log:
+    events = tmp / "events.log"
+    events.write_text(events_before(events.read_text() if events.exists() else "", name,
+                                    meta.get("telemetry", {}).get("events_bytes")))
+    with events.open("a") as log:
         log.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S%z')} forked from {src} at {name} ({n} interactions, "
                   f"{meta['updates']} updates): reward {old_reward!r} -> {cfg.reward!r}, budget {old_budget} -> "
                   f"{cfg.interactions}\n")

@@ -218,7 +218,9 @@ class Telemetry:
     # ------------------------------------------------------------------ resume
     def counts(self) -> dict[str, int]:
         """Rows written so far, recorded by a checkpoint."""
-        return {"metrics_rows": len(self.metrics_log.rows), "eval_rows": len(self.eval_log.rows)}
+        events = self.run_dir.path / "events.log"
+        return {"metrics_rows": len(self.metrics_log.rows), "eval_rows": len(self.eval_log.rows),
+                "events_bytes": events.stat().st_size if events.exists() else 0}
 
     def cut_to(self, metrics_rows: int, eval_rows: int) -> int:
         """Drop the rows written after the checkpoint a run resumes from, and their episode
