@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -370,7 +371,9 @@ def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) 
         ax.set_title(f"{variant_label(task, variant)}: {group[0].run.label}, {len(group)} seed(s)", fontsize=10)
         ax.legend(fontsize=7)
     cpus = sorted({_cpu(o.run) for o in outcomes})
-    fig.suptitle(f"fin ray at the paper's budget; dotted: periodic test starts. {'; '.join(cpus)}", fontsize=8)
+    title = f"fin ray at the paper's budget; dotted: periodic test starts. {'; '.join(cpus)}"
+    # one line per figure width (about 16 characters an inch at 8 pt): the CPUs of several runs
+    fig.suptitle(textwrap.fill(title, width=int(16 * fig.get_figwidth())), fontsize=8)
     return save_figure(fig, out)
 
 
