@@ -3,8 +3,9 @@
 :func:`aptrl.training.learner.learner_threads` gives a CPU learner the cores that the run's
 own processes leave it (paused workers, an idle evaluator). It cannot see other jobs on the
 machine. Where another process takes one of those cores, threads that wait for each other
-at every parallel region of an update collapse: on a 2-core AMD EPYC with a training run
-beside it, a small SAC learner ran 318 ms per update on 2 threads against 14 ms on one.
+at every parallel region of an update collapse: on a 2-core AMD EPYC (Zen 2) beside a job that
+keeps one core busy, the paper's SAC learner ran 166 ms per update on 2 threads against 69 ms
+on one, where alone 2 threads took 41 ms against 59 (benchmarks/learner_threads_shared.py).
 :class:`ThreadChooser` therefore times the updates on one thread and on all the free cores
 and keeps the faster, for a while, then measures again (the other job may have ended).
 """
