@@ -57,10 +57,10 @@ def test_fit_threads_by_strategy_pause_and_evaluation(monkeypatch):
     assert _runner(AptRunner, evaluating=False, chooser=slower) == 1  # 2 free, not measured: 1 is timed first
 
 
-def test_st_learner_takes_the_idle_worker_core_and_gives_it_back_to_the_evaluator(tmp_path, monkeypatch):
-    """A real ST run on 3 usable cores (as the learner sees them): its updates run on 3 threads
-    while no evaluation runs and on 2 while one does, never more."""
-    monkeypatch.setattr("aptrl.machine.usable_cores", lambda: 3)
+def _st_update_threads(out, monkeypatch, cores: int, interactions: int, evaluation: dict) -> list[int]:  # noqa: ANN001
+    """Train a small ST run on ``cores`` usable cores (as the learner sees them) into ``out``;
+    the torch thread count of each of its updates."""
+    monkeypatch.setattr("aptrl.machine.usable_cores", lambda: cores)
     threads: list[int] = []
     step = SAC.step
 
@@ -69,19 +69,25 @@ def test_st_learner_takes_the_idle_worker_core_and_gives_it_back_to_the_evaluato
         return step(self, batch)
 
     monkeypatch.setattr(SAC, "step", counting_step)
-    # the cores it is given, unmeasured: 3 threads on this 2-core machine are slower than 1
-    monkeypatch.setattr(ThreadChooser, "choose", lambda self, free: free)
     before = torch.get_num_threads()
     try:
-        cfg = from_dict(TrainConfig, {
-            "env": "target", "strategy": "st", "interactions": 600, "progress": False, "out": str(tmp_path / "st"),
+        train(from_dict(TrainConfig, {
+            "env": "target", "strategy": "st", "interactions": interactions, "progress": False, "out": str(out),
             "agent": {"hidden": (32, 32), "batch_size": 32},
-            "schedule": {"learning_starts": 100, "random_steps": 100},
-            "eval": {"every": 100, "episodes": 2},
-        })
-        train(cfg)
+            "schedule": {"learning_starts": 100, "random_steps": 100}, "eval": evaluation,
+        }))
     finally:
         torch.set_num_threads(before)
+    return threads
+
+
+def test_st_learner_takes_the_idle_worker_core_and_gives_it_back_to_the_evaluator(tmp_path, monkeypatch):
+    """A real ST run on 3 usable cores (as the learner sees them): its updates run on 3 threads
+    while no evaluation runs and on 2 while one does, never more."""
+    # the cores it is given, unmeasured: 3 threads on this 2-core machine are slower than 1
+    monkeypatch.setattr(ThreadChooser, "choose", lambda self, free: free)
+    threads = _st_update_threads(tmp_path / "st", monkeypatch, cores=3, interactions=600,
+                                 evaluation={"every": 100, "episodes": 2})
     assert len(threads) >= 400
     assert set(threads) <= {2, 3}, sorted(set(threads))
     assert threads.count(3) > len(threads) // 2  # evaluations are short: most updates have every core
@@ -152,26 +158,8 @@ def test_chooser_refuses_bad_settings_by_name():
 def test_a_cpu_learner_times_its_thread_counts_and_logs_the_choice(tmp_path, monkeypatch):
     """A real ST run given 2 free cores: the learner times 1 and 2 threads from its own updates
     and says what it chose in events.log; its updates ran on those two counts only."""
-    monkeypatch.setattr("aptrl.machine.usable_cores", lambda: 2)
-    threads: list[int] = []
-    step = SAC.step
-
-    def counting_step(self, batch):
-        threads.append(torch.get_num_threads())
-        return step(self, batch)
-
-    monkeypatch.setattr(SAC, "step", counting_step)
-    before = torch.get_num_threads()
-    try:
-        cfg = from_dict(TrainConfig, {
-            "env": "target", "strategy": "st", "interactions": 400, "progress": False, "out": str(tmp_path / "st"),
-            "agent": {"hidden": (32, 32), "batch_size": 32},
-            "schedule": {"learning_starts": 100, "random_steps": 100},
-            "eval": {"every": 1000, "episodes": 1},
-        })
-        train(cfg)
-    finally:
-        torch.set_num_threads(before)
+    threads = _st_update_threads(tmp_path / "st", monkeypatch, cores=2, interactions=400,
+                                 evaluation={"every": 1000, "episodes": 1})
     events = (tmp_path / "st" / "events.log").read_text()
     assert "learner threads with 2 free cores: " in events, events
     assert set(threads) == {1, 2}, sorted(set(threads))

@@ -75,6 +75,7 @@ class Learner:
         self.after_step: Callable[[], None] | None = None  # the runner's pacing of the workers
         # the thread count measured (a CPU learner whose threads follow the free cores)
         measured = cfg.learner_threads == 0 and self.agent.device.type == "cpu"
+        # (through self.log as it is when the choice is made: the runner sets it to the telemetry's)
         self.thread_chooser = ThreadChooser(log=lambda msg: self.log(msg)) if measured else None
 
     # ------------------------------------------------------------------ rewards (GSLF)

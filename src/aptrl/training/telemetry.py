@@ -102,13 +102,18 @@ class Telemetry:
         if self.pbar is not None:
             self.pbar.update(n)
 
+    @property
+    def events_path(self) -> Path:
+        """``events.log``: one line per event, appended; a checkpoint records its size."""
+        return self.run_dir.path / "events.log"
+
     def log(self, msg: str) -> None:
         line = f"[aptrl {self.now():8.1f}s] {msg}"
         if self.pbar is not None:
             self.pbar.write(line)
         else:
             print(line, flush=True)
-        with (self.run_dir.path / "events.log").open("a") as f:
+        with self.events_path.open("a") as f:
             f.write(line + "\n")
 
     def due(self) -> bool:
@@ -218,7 +223,7 @@ class Telemetry:
     # ------------------------------------------------------------------ resume
     def counts(self) -> dict[str, int]:
         """Rows written so far, recorded by a checkpoint."""
-        events = self.run_dir.path / "events.log"
+        events = self.events_path
         return {"metrics_rows": len(self.metrics_log.rows), "eval_rows": len(self.eval_log.rows),
                 "events_bytes": events.stat().st_size if events.exists() else 0}
 
