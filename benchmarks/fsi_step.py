@@ -82,7 +82,8 @@ PHASES = [
     ("pressure on the ray's box", poisson.PoissonSolver, "synthesise_box"),
     ("pressure on the ray's box", poisson.PoissonSolver, "add_solve_spectral_box"),
     ("pressure synthesis", poisson.PoissonSolver, "synthesise"),
-    ("coupling (LU, spreading, rest)", ib.StrongCoupling, "solve"),
+    ("coupling (LU, spreading, rest)", ib.StrongCoupling, "solve_force"),
+    ("coupling (LU, spreading, rest)", ib.CoupledForce, "project"),
     ("structure step", finray.BilaminarRay, "step"),
     ("checks (CFL, blow-up)", simulation.FinRaySimulation, "_check"),
 ]

@@ -181,3 +181,37 @@ def test_factorisation_is_reused_only_for_the_same_mobility():
     assert coupling._lu_mobility is light
     _, reused_light = solve(light, True, coupling)
     assert np.array_equal(reused_light, fresh_light)
+
+
+def test_a_continued_pass_equals_a_restarted_one():
+    """``solve_force(start=...)`` (the simulation's second coupling pass) continues the
+    rejected force's unprojected flow instead of spreading the force again and transforming
+    the grid: the force, the body velocity and the projected flow equal those of a pass
+    started from ``initial_force = start.force`` to round-off. A force is projected or
+    continued once, and only within its own step."""
+    fluid = FluidSolver(Grid.uniform(48, 48, (-L, L), (-L, L)), 1e-6, 5e-4,
+                        FlowBoundaries(("velocity", "velocity"), velocity=(0.0, 0.0)))
+    points, weights = plate(0.2, 11, (-L / 2, 0.0))
+    markers = Markers.build(fluid.grid, points, weights)
+    C = fluid.dt / 0.4 * np.eye(2 * markers.size)
+    kick = np.tile([0.0, 0.01], (markers.size, 1))
+    u, v = fluid.predict()
+    coupling = StrongCoupling(fluid, tolerance=1e-9)
+    first = coupling.solve_force(u, v, markers, kick, C)
+    # the structure "rejects" it: a second pass with another free velocity, from its force
+    kick2 = kick + np.array([1e-3, -2e-3])
+    restarted = coupling.solve(u, v, markers, kick2, C, initial_force=first.force)
+    continued = coupling.solve_force(u, v, markers, kick2, C, start=first).project()
+    scale = np.max(np.abs(restarted.force))
+    np.testing.assert_allclose(continued.force, restarted.force, rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(continued.body_velocity, restarted.body_velocity, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(continued.u, restarted.u, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(continued.v, restarted.v, rtol=0, atol=1e-12)
+    assert np.max(np.abs(fluid.divergence(continued.u, continued.v))) < 1e-10
+    with pytest.raises(RuntimeError, match="already projected or continued"):
+        first.project()  # continued: its arrays belong to the continuation now
+    other = coupling.solve_force(u, v, markers, kick, C)
+    with pytest.raises(ValueError, match="same step"):
+        coupling.solve_force(u.copy(), v, markers, kick, C, start=other)
+    with pytest.raises(ValueError, match="initial_force or start"):
+        coupling.solve_force(u, v, markers, kick, C, initial_force=other.force, start=other)

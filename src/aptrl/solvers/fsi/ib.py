@@ -59,7 +59,11 @@ solver's spectral coefficients: the first projection costs a full forward transf
 each correction only the transform of its source on the points' box, and ``J u``
 needs the potential on that box alone (:meth:`.PoissonSolver.synthesise_box`); the
 field is synthesised once, when the force is final - a step costs one forward and one
-backward transform of the grid instead of two solves. Beyond
+backward transform of the grid instead of two solves. "Final" is the caller's word: a
+coupled structure may reject the force (its nonlinear step moves differently from its
+linearisation), and :meth:`StrongCoupling.solve_force` returns a :class:`CoupledForce`
+whose flow is projected only when accepted, or continued by the next pass from its
+unprojected flow and potential (no forward transform, no respreading) when not. Beyond
 ``max_iterations`` corrections :class:`CouplingNotConverged` is raised. ``M`` is
 reassembled when a point has moved by more than ``refresh_distance`` cells since the
 last assembly (default: any motion).
@@ -465,6 +469,62 @@ class CouplingResult:
     iterations: int
 
 
+class CoupledForce:
+    """The force of a coupled step before its flow is projected (:meth:`StrongCoupling.solve_force`).
+
+    The force is final when the structure accepts it (the slip test of the caller's Newton
+    iteration on the coupled step); only then is the flow needed on the whole grid, which
+    costs the backward transform of the pressure solver and the gradient (:meth:`project`).
+    A force the structure rejects is continued instead (``solve_force(..., start=this)``):
+    its unprojected flow ``u* + dt/rho S F`` and potential already belong to it, so the
+    next pass starts without respreading the force or a forward transform of the grid.
+
+    Attributes:
+        force: ``(N, 2)`` force per unit length by the body on the fluid (N/m).
+        body_velocity: ``(N, 2)`` end-of-step body velocity ``U_free - C F`` (m/s).
+        residual: max constraint residual ``|U_body - alpha F - J u|`` (m/s).
+        iterations: corrections used by this pass.
+    """
+
+    __slots__ = ("force", "body_velocity", "residual", "iterations", "_u", "_v", "_phi_hat",
+                 "_key", "_fluid")
+
+    def __init__(self, fluid: FluidSolver, u: np.ndarray, v: np.ndarray, phi_hat: np.ndarray,
+                 force: np.ndarray, body_velocity: np.ndarray, residual: float, iterations: int,
+                 key: tuple) -> None:
+        self._fluid, self._key = fluid, key
+        self._u: np.ndarray | None = u
+        self._v: np.ndarray | None = v
+        self._phi_hat: np.ndarray | None = phi_hat
+        self.force, self.body_velocity = force, body_velocity
+        self.residual, self.iterations = residual, iterations
+
+    def project(self) -> CouplingResult:
+        """The end-of-step flow ``P (u* + dt/rho S F)`` and its potential. Once: it takes
+        over this object's arrays, which a later ``solve_force(start=...)`` cannot reuse."""
+        fluid, u, v, phi_hat = self._fluid, self._u, self._v, self._phi_hat
+        if u is None or v is None or phi_hat is None:
+            raise RuntimeError("this coupled force was already projected or continued")
+        phi = fluid.poisson.synthesise(phi_hat)
+        fluid.subtract_gradient(u, v, phi)
+        self._u = self._v = self._phi_hat = None
+        return CouplingResult(u, v, phi, self.force, self.body_velocity, self.residual, self.iterations)
+
+    def _take(self, key: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The unprojected flow and potential for a continuation of the same step (``key``:
+        the predicted flow's arrays, the points and ``dt``)."""
+        u, v, phi_hat = self._u, self._v, self._phi_hat
+        if u is None or v is None or phi_hat is None:
+            raise RuntimeError("this coupled force was already projected or continued")
+        *arrays, dt = key
+        *own_arrays, own_dt = self._key
+        if dt != own_dt or any(a is not b for a, b in zip(arrays, own_arrays, strict=True)):
+            raise ValueError("start= must be a coupled force of the same step: the same u*, v*, "
+                             "markers and dt")
+        self._u = self._v = self._phi_hat = None
+        return u, v, phi_hat
+
+
 @numba.njit(cache=True)
 def _preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
     """``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step) in one pass, the
@@ -557,7 +617,17 @@ class StrongCoupling:
               initial_force: np.ndarray | None = None, dt: float | None = None,
               reuse_factorisation: bool = False) -> CouplingResult:
         """Force and end-of-step velocity for the predicted (ghosted) ``u*, v*`` of a step ``dt``
-        (default: the fluid's nominal step).
+        (default: the fluid's nominal step): :meth:`solve_force`, projected."""
+        return self.solve_force(u_star, v_star, markers, u_free, mobility, initial_force, dt,
+                                reuse_factorisation).project()
+
+    def solve_force(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers,
+                    u_free: np.ndarray, mobility: np.ndarray | None = None,
+                    initial_force: np.ndarray | None = None, dt: float | None = None,
+                    reuse_factorisation: bool = False,
+                    start: CoupledForce | None = None) -> CoupledForce:
+        """The coupled force for the predicted (ghosted) ``u*, v*`` of a step ``dt`` (default:
+        the fluid's nominal step), its flow not yet projected (:class:`CoupledForce`).
 
         Args:
             u_star, v_star: predicted velocity (ghosted), before forcing and projection.
@@ -572,19 +642,32 @@ class StrongCoupling:
             reuse_factorisation: the same points, ``dt`` and ``mobility`` array (unchanged)
                 as the last call, whose factorisation of ``M`` is then reused (a chord
                 pass of the structure-fluid Newton iteration); ignored if any differs.
+            start: a coupled force of this same step (same ``u*, v*``, ``markers`` and
+                ``dt``) that the structure rejected: the pass continues from its force and
+                its unprojected flow (taken over: ``start`` can then not be projected),
+                which equals starting from ``initial_force = start.force`` to round-off
+                but saves the spreading and the forward transform of the grid.
         """
         fluid, poisson, n2 = self.fluid, self.fluid.poisson, 2 * markers.size
         dt = fluid.dt if dt is None else float(dt)
         scale = dt / fluid.rho
-        force = np.zeros(n2)
+        step_key = (u_star, v_star, markers, dt)
         # u holds u* + dt/rho S F unprojected, phi_hat the potential of its divergence in
         # the solver's eigenbasis. Until the force is final, the projected velocity is needed
-        # at the points only, so phi is synthesised on their box; the field once, at the end.
-        u, v = u_star.copy(), v_star.copy()
-        if initial_force is not None:
-            force = initial_force.ravel().astype(float)
-            markers.spread_into(initial_force, scale, u, v)
-        phi_hat = poisson.solve_spectral(fluid.divergence(u, v), sparse=False)
+        # at the points only, so phi is synthesised on their box; the field once, by
+        # CoupledForce.project when the caller accepts the force.
+        if start is not None:
+            if initial_force is not None:
+                raise ValueError("give initial_force or start, not both (start carries its force)")
+            u, v, phi_hat = start._take(step_key)
+            force = start.force.ravel().astype(float)
+        else:
+            force = np.zeros(n2)
+            u, v = u_star.copy(), v_star.copy()
+            if initial_force is not None:
+                force = initial_force.ravel().astype(float)
+                markers.spread_into(initial_force, scale, u, v)
+            phi_hat = poisson.solve_spectral(fluid.divergence(u, v), sparse=False)
         xs, ys = markers.box
         u_patch, v_patch, _ = markers.patch
 
@@ -621,10 +704,8 @@ class StrongCoupling:
             slip = body - alpha * force - at_points()
             residual = float(np.max(np.abs(slip)))
             if residual <= self.tolerance:
-                phi = poisson.synthesise(phi_hat)
-                fluid.subtract_gradient(u, v, phi)
-                return CouplingResult(u, v, phi, force.reshape(-1, 2), body.reshape(-1, 2),
-                                      residual, iteration)
+                return CoupledForce(fluid, u, v, phi_hat, force.reshape(-1, 2), body.reshape(-1, 2),
+                                    residual, iteration, step_key)
             if not np.isfinite(residual):
                 raise ValueError(f"the coupled force is not finite after {iteration + 1} corrections"
                                  " (non-finite flow, body velocity or mobility)")

@@ -62,8 +62,8 @@ Cost (``python benchmarks/fsi_step.py``, one core; docs/fsi.md): one full forwar
 full backward transform of the pressure solver per step (the coupling works on the ray's
 box until its force is final, :mod:`.ib`), plus the momentum kernel, one lattice-Green
 assembly, one structure Newton solve and one chord Newton solve (a second coupling pass, where
-needed, reuses the first pass's linearisation): 1.16-1.36 ms per step on the 125 x 124 default
-grid (revision 3) against 2.26-2.41 ms for revision 2's solver and grid in the same runs, a
+needed, reuses the first pass's linearisation and continues its unprojected flow): 1.16-1.36
+ms per step on the 125 x 124 default grid (revision 3) against 2.26-2.41 ms for revision 2's solver and grid in the same runs, a
 4000-step FinRay-v0 episode in 4.7-5.1 s of CPU for the unactuated ray and 5.4-6.4 s for the
 best-thrust sinusoid (three runs at load 1.8-2.2 on 2 cores). The stretched-grid
 pressure solve is dense BLAS work: run one simulation per process with
@@ -81,7 +81,7 @@ from .errors import SimulationDiverged
 from .finray import BilaminarRay, BilaminarRayParams, RayState, StructureDivergedError
 from .fluid import MAX_VISCOUS_NUMBER, FlowBoundaries, FlowState, FluidSolver, stable_cfl
 from .grid import Grid
-from .ib import CouplingNotConverged, CouplingResult, Markers, StrongCoupling
+from .ib import CoupledForce, CouplingNotConverged, CouplingResult, Markers, StrongCoupling
 from .kinematics import PitchPlunge
 
 
@@ -376,7 +376,8 @@ class FinRaySimulation:
         except ValueError as error:
             raise SimulationDiverged(self.step_index, "ray_position") from error
         u_star, v_star = fluid.predict(dt)
-        result, passes, slip = self._couple(u_star, v_star, markers, root, epsilon, dt)
+        coupled, passes, slip = self._couple(u_star, v_star, markers, root, epsilon, dt)
+        result = coupled.project()
         fluid.finish_step(result.u, result.v, result.phi, dt)
         self._check(slip, result, dt)
         self._previous_load, self._load = self._load, -result.force
@@ -385,18 +386,23 @@ class FinRaySimulation:
                 passes, slip, result.iterations)
 
     def _couple(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers, root,
-                epsilon: float, dt: float) -> tuple[CouplingResult, int, float]:
+                epsilon: float, dt: float) -> tuple[CoupledForce, int, float]:
         """Phases 3-5: the coupled force and the structure step, Newton on the slip.
 
-        Post-condition: the ray is at ``t + dt``; the returned flow meets the ray's
-        linearised velocity to ``coupling_tolerance`` and the nonlinear one to the
-        returned slip (<= ``slip_tolerance`` unless ``max_coupling_passes`` ran out).
+        Post-condition: the ray is at ``t + dt``; the returned force's flow (projected by
+        the caller, :meth:`.CoupledForce.project`) meets the ray's linearised velocity to
+        ``coupling_tolerance`` and the nonlinear one to the returned slip (<=
+        ``slip_tolerance`` unless ``max_coupling_passes`` ran out). A pass after the
+        first continues the last one's unprojected flow (``start=``), whose force is its
+        initial guess: no forward transform of the grid, and no backward one for a force
+        the structure rejects.
         """
         c, ray = self.config, self.ray
         # the load extrapolated linearly over the step (phase 3 of the module doc); the
         # last step may have been longer or shorter (sub-steps)
         ratio = dt / (self.fluid.state.dt or dt)
         start, load_ref = ray.get_state(), self._load + ratio * (self._load - self._previous_load)
+        coupled = None
         try:
             for coupling_pass in range(1, c.max_coupling_passes + 1):
                 # the second pass is a chord step: the first pass's mobility (and so its
@@ -406,13 +412,17 @@ class FinRaySimulation:
                 chord = coupling_pass == 2
                 if not chord:
                     u_free, mobility = ray.mobility(dt, root, epsilon, load_ref=load_ref)
-                result = self.coupling.solve(u_star, v_star, markers, u_free, mobility,
-                                             initial_force=-load_ref, dt=dt, reuse_factorisation=chord)
-                ray.step(dt, root, epsilon, -result.force)  # load: the fluid on the ray
-                slip = float(np.max(np.abs(ray.velocities - result.body_velocity)))
+                # the first pass starts from the extrapolated load, a later one from the last
+                # pass's force (= -load_ref) and its unprojected flow
+                coupled = self.coupling.solve_force(
+                    u_star, v_star, markers, u_free, mobility,
+                    initial_force=-load_ref if coupled is None else None, dt=dt,
+                    reuse_factorisation=chord, start=coupled)
+                ray.step(dt, root, epsilon, -coupled.force)  # load: the fluid on the ray
+                slip = float(np.max(np.abs(ray.velocities - coupled.body_velocity)))
                 if slip <= c.slip_tolerance or coupling_pass == c.max_coupling_passes:
-                    return result, coupling_pass, slip
-                load_ref = -result.force
+                    return coupled, coupling_pass, slip
+                load_ref = -coupled.force
                 if coupling_pass == 1:
                     u_free = ray.velocities - (mobility @ load_ref.ravel()).reshape(-1, 2)
                     ray.rewind(start)
