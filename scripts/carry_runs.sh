@@ -9,7 +9,8 @@
 #    interrupted, and scripts/paper_finray.sh stops after it;
 # 2. `aptrl pack` into carry/p13-NAME.tar.xz every p13 run not yet published under
 #    docs/results/, and every GSLF run whose forks (plateau, gslong, dinkel of its seed) are
-#    not all published, since they fork from its kept state before the switch: its logs,
+#    not all published (of the seeds in FORK_SEEDS, default 1: those the campaign forks from),
+#    since they fork from its kept state before the switch: its logs,
 #    episodes, newest good checkpoint state, kept states and the buffer segments they read,
 #    checked against their checksums (a fin-ray run at 25,000 interactions: about 25 MB); a
 #    published GSLF run with --kept-only (its kept states alone: what the forks need);
@@ -20,6 +21,7 @@ set -uo pipefail
 shopt -s nullglob
 here=$(cd "$(dirname "$0")/.." && pwd)
 RUNS=${RUNS:-$here/runs/paper}
+FORK_SEEDS=${FORK_SEEDS:-1}  # GSLF seeds whose state before the switch forks are made from
 [ -d "$RUNS" ] || { echo "carry_runs.sh: no folder RUNS=$RUNS" >&2; exit 2; }
 mkdir -p "$here/carry"
 touch "$RUNS/STOP"
@@ -48,6 +50,8 @@ needed() {  # does another machine still need run folder $1?
       # a folder here without a kept state has no fork point to carry (seed 0's went with its machine)
       [ -d "$1/checkpoints" ] && ! grep -qs '"kept": *true' "$1"/checkpoints/state-*/meta.json && return 1
       seed=${name##*-s}
+      # only the seeds the campaign forks from (scripts/paper_finray.sh's list: seed 1)
+      [[ " $FORK_SEEDS " == *" $seed "* ]] || return 1
       for fork in plateau gslong dinkel; do published "p13-$fork-s$seed" || return 0; done ;;
   esac
   return 1

@@ -317,7 +317,8 @@ def test_links_and_absolute_paths_in_an_archive_are_refused(tmp_path):
 def test_carry_runs_packs_unpublished_runs_whole_and_a_published_gslf_run_kept_only(tmp_path):
     """scripts/carry_runs.sh at the end of a session: an unpublished run is packed whole, a
     published GSLF run whose forks are not published keeps only its fork point, and the
-    archive of a published run no fork needs is removed."""
+    archive of a published run no fork needs is removed (a GSLF seed the campaign does not
+    fork from, FORK_SEEDS, included)."""
     import shutil
     import subprocess
     import sys
@@ -326,12 +327,14 @@ def test_carry_runs_packs_unpublished_runs_whole_and_a_published_gslf_run_kept_o
     here = tmp_path / "repo"
     (here / "scripts").mkdir(parents=True)
     shutil.copy(repo / "scripts" / "carry_runs.sh", here / "scripts")
-    for name in ("p13-gslf-s1", "p13-thrust-s0"):
+    for name in ("p13-gslf-s1", "p13-thrust-s0", "p13-gslf-s2"):
         (here / "docs" / "results" / name).mkdir(parents=True)
     (here / "carry").mkdir()
-    (here / "carry" / "p13-thrust-s0.tar.xz").write_bytes(b"old")
+    for name in ("p13-thrust-s0", "p13-gslf-s2"):
+        (here / "carry" / f"{name}.tar.xz").write_bytes(b"old")
     runs = tmp_path / "runs"
-    for name, state in (("p13-gslf-s1", "finished"), ("p13-thrust-s2", "interrupted"), ("p13-gslf-s0", "finished")):
+    for name, state in (("p13-gslf-s1", "finished"), ("p13-thrust-s2", "interrupted"), ("p13-gslf-s0", "finished"),
+                        ("p13-gslf-s2", "finished")):
         run = _fake_run(runs / name)
         (run / "config.json").write_text(json.dumps({"config": {"buffer_size": 25}}))
         (run / "status.json").write_text(json.dumps({"state": state, "interactions": 60}))
@@ -348,6 +351,7 @@ def test_carry_runs_packs_unpublished_runs_whole_and_a_published_gslf_run_kept_o
     assert not thrust["kept_only"] and thrust["states"] == ["state-000006", "state-000002"]
     assert not (here / "carry" / "p13-thrust-s0.tar.xz").exists()
     assert not (here / "carry" / "p13-gslf-s0.tar.xz").exists()
+    assert not (here / "carry" / "p13-gslf-s2.tar.xz").exists()  # kept state, but no fork of seed 2 planned
     assert "--kept-only (published; its forks are not)" in done.stdout
     # an interpreter that cannot answer whether a run is live stops the script, by name
     broken = {**env, "PATH": f"{tmp_path / 'bin'}{os.pathsep}{env['PATH']}"}
