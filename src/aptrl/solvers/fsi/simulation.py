@@ -63,9 +63,10 @@ full backward transform of the pressure solver per step (the coupling works on t
 box until its force is final, :mod:`.ib`), plus the momentum kernel, one lattice-Green
 assembly, one structure Newton solve and one chord Newton solve (a second coupling pass, where
 needed, reuses the first pass's linearisation and continues its unprojected flow): 1.16-1.36
-ms per step on the 125 x 124 default grid (revision 3) against 2.26-2.41 ms for revision 2's solver and grid in the same runs, a
-4000-step FinRay-v0 episode in 4.7-5.1 s of CPU for the unactuated ray and 5.4-6.4 s for the
-best-thrust sinusoid (three runs at load 1.8-2.2 on 2 cores). The stretched-grid
+ms per step on the 125 x 124 default grid (revision 3) on an Intel Xeon with AVX-512 and 1.31
+ms on a Zen 2 EPYC, against 2.26-2.41 ms for revision 2's solver and grid in the same runs; a
+4000-step FinRay-v0 episode in 4.6-5.1 s of CPU for the unactuated ray on the Xeon (5.1 s on
+the Zen 2) and 5.4-6.4 s for the best-thrust sinusoid. The stretched-grid
 pressure solve is dense BLAS work: run one simulation per process with
 ``OPENBLAS_NUM_THREADS=1`` (as the training backends set), since multi-threaded BLAS on
 shared cores was measured 3-10x slower.
