@@ -5,9 +5,9 @@ same machine under the same load (issue 12).
     python benchmarks/fsi_ab.py --base COMMIT                  # 3 rounds of the three cases
     python benchmarks/fsi_ab.py --base COMMIT --rounds 5 --cases best_thrust
 
-Cases: ``unactuated`` and ``best_thrust`` (the baseline's four-cycle episodes, epsilon0 = 0 and
-0.003 / 270 deg, ``aptrl.baselines.sinusoid.run_case``) and ``learned_policy`` (the actions of
-the last test episode from rest of ``--policy-run``, replayed through ``aptrl/FinRay-v0``: the
+Cases: ``unactuated``, ``best_thrust`` and ``best_efficiency`` (the baseline's four-cycle
+episodes of ``fsi_step.CASES``, ``aptrl.baselines.sinusoid.run_case``) and ``learned_policy``
+(the actions of the last test episode from rest of ``--policy-run``, replayed through ``aptrl/FinRay-v0``: the
 episode that training runs, with its sub-steps). Each round runs every case in a fresh child
 process for each side, on one thread, base first in odd rounds and last in even ones (so a
 drift of the machine's speed does not favour one side); the numba kernels of both sides are compiled
@@ -31,10 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from aptrl.machine import cpu_summary
-
-RESULTS = Path(__file__).parent / "results"
-REPO = Path(__file__).resolve().parent.parent
-CASES = {"unactuated": (0.0, 0.0), "best_thrust": (0.003, 270.0)}
+from fsi_step import CASES, REPO, RESULTS, last_evaluation  # benchmarks/ is this script's path
 
 #: run in the child: one case, CPU time, passes per sub-step (counted round the coupled step)
 _CHILD = """
@@ -79,15 +76,10 @@ print(json.dumps({"cpu_s": cpu, "sub_steps": len(passes),
 
 def policy_actions(run_dir: Path, out: Path) -> dict:
     """The last evaluation's test episode from rest of ``run_dir``, saved for the children."""
-    from aptrl.analysis.finray import episode_files
-    from aptrl.analysis.runs import load_episodes, load_run
-
-    run = load_run(run_dir)
-    files = episode_files(run)
-    if not files:
-        raise SystemExit(f"fsi_ab.py: {run_dir} has no test episodes (episodes/eval_*.npz)")
-    index = max(files)
-    episodes = load_episodes(files[index])
+    last = last_evaluation(run_dir)
+    if last is None:
+        raise SystemExit(f"fsi_ab.py: {run_dir} is no run folder with test episodes (episodes/eval_*.npz)")
+    run, index, episodes = last
     ep = next((e for e in episodes if not e.get("options")), None)
     if ep is None:
         raise SystemExit(f"fsi_ab.py: evaluation {index} of {run_dir} has no episode from rest")

@@ -190,13 +190,11 @@ def episode(case: tuple[float, float]) -> dict:
             "sub_steps": substeps[0], "total_thrust": thrust, "total_power": power}
 
 
-def policy_episode(run_dir: Path) -> dict | None:
-    """The last evaluation's test episode from rest of a FinRay-v0 run folder, its actions
-    replayed: the cost of an episode that training actually runs (a learned policy's offsets
-    switch, whip the tip and need sub-steps, unlike the sinusoids). None without the folder."""
+def last_evaluation(run_dir: Path) -> tuple | None:
+    """``(run, index, episodes)`` of the last evaluation of a FinRay-v0 run folder (its test
+    episodes, ``aptrl.analysis.runs.load_episodes``); None without the folder or episodes."""
     from aptrl.analysis.finray import episode_files
     from aptrl.analysis.runs import load_episodes, load_run
-    from aptrl.envs.finray import FinRayEnv
 
     if not (run_dir / "config.json").exists():
         return None
@@ -205,7 +203,19 @@ def policy_episode(run_dir: Path) -> dict | None:
     if not files:
         return None
     index = max(files)
-    episodes = load_episodes(files[index])
+    return run, index, load_episodes(files[index])
+
+
+def policy_episode(run_dir: Path) -> dict | None:
+    """The last evaluation's test episode from rest of a FinRay-v0 run folder, its actions
+    replayed: the cost of an episode that training actually runs (a learned policy's offsets
+    switch, whip the tip and need sub-steps, unlike the sinusoids). None without the folder."""
+    from aptrl.envs.finray import FinRayEnv
+
+    last = last_evaluation(run_dir)
+    if last is None:
+        return None
+    run, index, episodes = last
     ep = next((e for e in episodes if not e.get("options")), episodes[0])
     env = FinRayEnv(**run.config.get("env_kwargs", {}))
     env.reset(options=ep.get("options") or None)
