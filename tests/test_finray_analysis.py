@@ -329,6 +329,24 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     assert figure is not None and figure.stat().st_size > 10_000
     assert main(["paper", str(finray_run), "--baseline", str(baseline_dir)]) == 0
 
+    # every evaluation of every run, as eval.csv's means over the starts: sum C_T and sum C_P
+    # from the episode files, the stage return and stage from eval.csv
+    evaluations = (tmp_path / "table" / "paper_evaluations.md").read_text()
+    gslf = outcome(load_run(finray_run), last=3)
+    ev = load_run(finray_run).evals
+    assert gslf.thrust.mean(axis=1) == pytest.approx(ev["test_thrust_sum"], rel=1e-5)
+    assert gslf.power.mean(axis=1) == pytest.approx(ev["test_power_sum"], rel=1e-5)
+    assert gslf.returns == pytest.approx(list(ev["test_return"]))
+    assert gslf.stages == [str(s) for s in ev["stage"]] and set(gslf.stages) == {"gs", "lf"}
+    lines = evaluations.splitlines()
+    assert lines.index("max thrust: per evaluation, mean over the test starts") < lines.index(
+        "max efficiency (GSLF): per evaluation, mean over the test starts")
+    header = next(line for line in lines if line.startswith("| interactions |"))
+    assert header.count("|") == len(gslf.scheduled) + 2
+    assert "| seed 0: reward stage | " + " | ".join(gslf.stages) + " |" in lines
+    power_row = "| seed 0: sum C_P | " + " | ".join(f"{x:.1f}" for x in gslf.power.mean(axis=1)) + " |"
+    assert lines.count(power_row) == 2  # the GSLF run and its copy read as a thrust run
+
     # an alternative reward schedule gets its own row and panel, after the paper's GSLF, whose
     # seeds it never joins; the paper's columns stay empty for it
     alt = tmp_path / "effinc"

@@ -296,7 +296,8 @@ def cmd_paper(argv: list[str]) -> int:
     p.add_argument("runs", nargs="+", help="fin-ray run folders (thrust and efficiency runs may be mixed)")
     p.add_argument("--baseline", required=True, help="the baseline folder (aptrl baseline)")
     p.add_argument("--last", type=int, default=3, help="evaluations at the end of each run to average (default 3)")
-    p.add_argument("--out", help="folder for paper_table.md, paper_table.json and paper_learning.png")
+    p.add_argument("--out", help="folder for paper_table.md, paper_table.json, paper_evaluations.md (every "
+                   "evaluation of every run: sum C_T, sum C_P, efficiency, test return) and paper_learning.png")
     args = p.parse_args(argv)
     text, _, figure = paper_table(args.runs, args.baseline, args.last, Path(args.out) if args.out else None)
     print(text, end="")

@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.analysis.finray import Baseline, check_baseline, comparison_case, episode_files, is_finray
+from aptrl.analysis.finray import (Baseline, check_baseline, comparison_case, episode_files, eval_stages,
+                                   is_finray)
 from aptrl.analysis.plotting import pyplot, save_figure
 from aptrl.analysis.runs import Run, load_episodes, reward_stages
 
@@ -56,9 +57,18 @@ class Outcome:
     """Total thrust sum C_T, shape (evaluations, starts)."""
     efficiency: np.ndarray
     """Episode efficiency eta (the running value at the last step), shape (evaluations, starts)."""
+    power: np.ndarray
+    """Total power sum C_P, shape (evaluations, starts)."""
     starts: list[str]
     """A label of each test start (``rest``, ``periodic 1``, ...)."""
     last: int
+    stages: list[str] = field(default_factory=list)
+    """The reward stage in force at each evaluation (``eval.csv``; empty where unrecorded):
+    the reward of :attr:`returns`."""
+    returns: list[float] = field(default_factory=list)
+    """The test return at each evaluation, the mean over the starts under the reward stage
+    in force (``eval.csv``'s ``test_return``: the episode files keep the env's own reward;
+    nan where unrecorded)."""
     used: list[int] = field(default_factory=list)
     """Interactions of the evaluations the means are over."""
     dropped: int = 0
@@ -139,9 +149,13 @@ def outcome(run: Run, last: int = 3) -> Outcome:
         raise ValueError(f"{run.path} is not a fin-ray run (its evaluations have no thrust and power)")
     if last < 1:
         raise ValueError(f"last must be >= 1 evaluation, got {last}")
-    inter, thrust, eta, labels, dropped = [], [], [], None, 0
+    inter, thrust, eta, power, returns, stages, labels, dropped = [], [], [], [], [], [], None, 0
     env_kwargs = dict(run.config.get("env_kwargs", {}))
-    for _, path in episode_files(run).items():
+    in_force = eval_stages(run)
+    ev = run.evals
+    stage_return = ({int(i): float(r) for i, r in zip(ev["eval_index"], ev["test_return"], strict=True)}
+                    if "eval_index" in ev and "test_return" in ev else {})
+    for index, path in episode_files(run).items():
         episodes = load_episodes(path)
         if any(ep["failed"] or not len(ep["rewards"]) for ep in episodes):
             dropped += 1
@@ -155,11 +169,15 @@ def outcome(run: Run, last: int = 3) -> Outcome:
             inter.append(int(f["meta_interactions"]))
         thrust.append([float(ep["physics"]["thrust"].sum()) for ep in episodes])
         eta.append([float(ep["physics"]["efficiency"][-1]) for ep in episodes])
+        power.append([float(ep["physics"]["power"].sum()) for ep in episodes])
+        returns.append(stage_return.get(index, math.nan))
+        stages.append(in_force.get(index, ""))
     if not inter:
         raise ValueError(f"{run.path} has no complete test evaluation (episodes/eval_*.npz)")
     order = np.argsort(inter, kind="stable")
     out = Outcome(run, comparison_case(run), [inter[i] for i in order], np.asarray(thrust)[order],
-                  np.asarray(eta)[order], labels or [], last, dropped=dropped)
+                  np.asarray(eta)[order], np.asarray(power)[order], labels or [], last,
+                  stages=[stages[i] for i in order], returns=[returns[i] for i in order], dropped=dropped)
     out.used = out.interactions[-last:]
     return out
 
@@ -313,6 +331,38 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def evaluation_table(outcomes: Sequence[Outcome]) -> str:
+    """Per task and reward schedule (:func:`groups`), one Markdown table of the runs' every
+    evaluation: columns are the scheduled interaction counts (:attr:`Outcome.scheduled`),
+    rows per seed the mean over the test starts of sum C_T, sum C_P, the efficiency (the mean
+    of each start's eta) and the test return under the reward stage in force, with that
+    stage where the run has more than one. These are ``eval.csv``'s ``test_*`` means, with failed evaluations
+    left out, so a learning curve in the README is a command's output, not arithmetic."""
+    parts = []
+    for task, variant, group in groups(outcomes):
+        grid = sorted({i for o in group for i in o.scheduled})
+        parts.append(f"{variant_label(task, variant)}: per evaluation, mean over the test starts")
+        parts.append("")
+        parts.append("| interactions | " + " | ".join(f"{i:,}" for i in grid) + " |")
+        parts.append("|---|" + "---|" * len(grid))
+        for o in sorted(group, key=lambda o: o.seed):
+            at = {i: k for k, i in enumerate(o.scheduled)}
+
+            def row(name: str, values: Sequence[Any], fmt: str, o: Outcome = o, at: dict = at) -> str:
+                cells = [format(values[at[i]], fmt) if i in at else "-" for i in grid]
+                return f"| seed {o.seed}: {name} | " + " | ".join(cells) + " |"
+
+            if len(set(o.stages) - {""}) > 1:
+                parts.append(row("reward stage", o.stages, "s"))
+            rows = [("sum C_T", o.thrust.mean(axis=1), ".1f"), ("sum C_P", o.power.mean(axis=1), ".1f"),
+                    ("efficiency (%)", 100 * o.efficiency.mean(axis=1), ".1f"),
+                    ("test return", o.returns, ".1f")]
+            for name, values, fmt in rows:
+                parts.append(row(name, values, fmt))
+        parts.append("")
+    return "\n".join(parts)
+
+
 def _mean_series(group: Sequence[Outcome], quantity: str) -> tuple[list[int], list[float]]:
     """The seeds' mean of ``quantity`` from rest at the evaluations every seed has, matched by
     their scheduled interaction counts (:attr:`Outcome.scheduled`: an evaluation due at 54,000
@@ -380,7 +430,8 @@ def learning_figure(outcomes: Sequence[Outcome], baseline: Baseline, out: Path) 
 def paper_table(paths: Sequence[str | Path], baseline_dir: str | Path, last: int = 3,
                 out: Path | None = None) -> tuple[str, list[dict[str, Any]], Path | None]:
     """Markdown table and rows for the runs at ``paths``; with ``out`` (a folder) also
-    ``paper_table.md``, ``paper_table.json`` and ``paper_learning.png`` there."""
+    ``paper_table.md``, ``paper_table.json``, ``paper_evaluations.md`` (every evaluation of
+    every run, :func:`evaluation_table`) and ``paper_learning.png`` there."""
     from aptrl.analysis.finray import read_baseline
     from aptrl.analysis.runs import load_run
 
@@ -394,6 +445,7 @@ def paper_table(paths: Sequence[str | Path], baseline_dir: str | Path, last: int
         out.mkdir(parents=True, exist_ok=True)
         (out / "paper_table.md").write_text(text)
         (out / "paper_table.json").write_text(json.dumps(rows, indent=2) + "\n")
+        (out / "paper_evaluations.md").write_text(evaluation_table(outcomes))
         try:
             figure = learning_figure(outcomes, baseline, out / "paper_learning.png")
         except RuntimeError:  # no matplotlib: the table still stands
