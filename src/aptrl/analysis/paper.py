@@ -31,8 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.analysis.finray import (Baseline, check_baseline, comparison_case, episode_files, eval_stages,
-                                   is_finray)
+from aptrl.analysis.finray import Baseline, check_baseline, comparison_case, episode_files, eval_stages, is_finray
 from aptrl.analysis.plotting import pyplot, save_figure
 from aptrl.analysis.runs import Run, load_episodes, reward_stages
 
@@ -346,19 +345,15 @@ def evaluation_table(outcomes: Sequence[Outcome]) -> str:
         parts.append("| interactions | " + " | ".join(f"{i:,}" for i in grid) + " |")
         parts.append("|---|" + "---|" * len(grid))
         for o in sorted(group, key=lambda o: o.seed):
-            at = {i: k for k, i in enumerate(o.scheduled)}
-
-            def row(name: str, values: Sequence[Any], fmt: str, o: Outcome = o, at: dict = at) -> str:
-                cells = [format(values[at[i]], fmt) if i in at else "-" for i in grid]
-                return f"| seed {o.seed}: {name} | " + " | ".join(cells) + " |"
-
+            rows: list[tuple[str, Sequence[Any], str]] = [
+                ("sum C_T", o.thrust.mean(axis=1), ".1f"), ("sum C_P", o.power.mean(axis=1), ".1f"),
+                ("efficiency (%)", 100 * o.efficiency.mean(axis=1), ".1f"), ("test return", o.returns, ".1f")]
             if len(set(o.stages) - {""}) > 1:
-                parts.append(row("reward stage", o.stages, "s"))
-            rows = [("sum C_T", o.thrust.mean(axis=1), ".1f"), ("sum C_P", o.power.mean(axis=1), ".1f"),
-                    ("efficiency (%)", 100 * o.efficiency.mean(axis=1), ".1f"),
-                    ("test return", o.returns, ".1f")]
+                rows.insert(0, ("reward stage", o.stages, "s"))
+            at = {i: k for k, i in enumerate(o.scheduled)}
             for name, values, fmt in rows:
-                parts.append(row(name, values, fmt))
+                cells = [format(values[at[i]], fmt) if i in at else "-" for i in grid]
+                parts.append(f"| seed {o.seed}: {name} | " + " | ".join(cells) + " |")
         parts.append("")
     return "\n".join(parts)
 
