@@ -333,7 +333,7 @@ def test_paper_table_from_run_folders(finray_run, baseline_dir, tmp_path):
     # from the episode files, the stage return and stage from eval.csv
     evaluations = (tmp_path / "table" / "paper_evaluations.md").read_text()
     gslf = outcome(load_run(finray_run), last=3)
-    ev = load_run(finray_run).evals
+    ev = gslf.run.evals
     assert gslf.thrust.mean(axis=1) == pytest.approx(ev["test_thrust_sum"], rel=1e-5)
     assert gslf.power.mean(axis=1) == pytest.approx(ev["test_power_sum"], rel=1e-5)
     assert gslf.returns == pytest.approx(list(ev["test_return"]))

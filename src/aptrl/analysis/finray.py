@@ -331,7 +331,7 @@ def tsne_embedding(x: np.ndarray, seed: int = 0) -> np.ndarray:
     return np.asarray(tsne.fit_transform(centred))
 
 
-def _by_index(run: Run, column: str, index: np.ndarray) -> np.ndarray:
+def eval_column(run: Run, column: str, index: np.ndarray) -> np.ndarray:
     """``eval.csv``'s ``column`` at the evaluations ``index`` (NaN where it has no row)."""
     ev = run.evals
     if column not in ev or "eval_index" not in ev:
@@ -344,10 +344,10 @@ def tsne_contours(run: Run, index: np.ndarray, eta: np.ndarray) -> list[tuple[st
     """The quantities the t-SNE panels are contoured by, normalised to [0, 1] over the run:
     the returns of r_GS and r_LF of each trajectory's evaluation where ``eval.csv`` has them
     (else the run's own test return) and the trajectory's efficiency eta."""
-    out = [(label, _normalise(_by_index(run, col, index)))
+    out = [(label, _normalise(eval_column(run, col, index)))
            for col, label in (("test_return_gs", "r_GS"), ("test_return_lf", "r_LF")) if col in run.evals]
     if not out:
-        out.append(("test return", _normalise(_by_index(run, "test_return", index))))
+        out.append(("test return", _normalise(eval_column(run, "test_return", index))))
     out.append(("efficiency eta", _normalise(np.asarray(eta, dtype=float))))
     return out
 

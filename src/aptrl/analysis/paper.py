@@ -31,7 +31,15 @@ from typing import Any
 
 import numpy as np
 
-from aptrl.analysis.finray import Baseline, check_baseline, comparison_case, episode_files, eval_stages, is_finray
+from aptrl.analysis.finray import (
+    Baseline,
+    check_baseline,
+    comparison_case,
+    episode_files,
+    eval_column,
+    eval_stages,
+    is_finray,
+)
 from aptrl.analysis.plotting import pyplot, save_figure
 from aptrl.analysis.runs import Run, load_episodes, reward_stages
 
@@ -148,12 +156,8 @@ def outcome(run: Run, last: int = 3) -> Outcome:
         raise ValueError(f"{run.path} is not a fin-ray run (its evaluations have no thrust and power)")
     if last < 1:
         raise ValueError(f"last must be >= 1 evaluation, got {last}")
-    inter, thrust, eta, power, returns, stages, labels, dropped = [], [], [], [], [], [], None, 0
+    indices, inter, thrust, eta, power, labels, dropped = [], [], [], [], [], None, 0
     env_kwargs = dict(run.config.get("env_kwargs", {}))
-    in_force = eval_stages(run)
-    ev = run.evals
-    stage_return = ({int(i): float(r) for i, r in zip(ev["eval_index"], ev["test_return"], strict=True)}
-                    if "eval_index" in ev and "test_return" in ev else {})
     for index, path in episode_files(run).items():
         episodes = load_episodes(path)
         if any(ep["failed"] or not len(ep["rewards"]) for ep in episodes):
@@ -169,14 +173,15 @@ def outcome(run: Run, last: int = 3) -> Outcome:
         thrust.append([float(ep["physics"]["thrust"].sum()) for ep in episodes])
         eta.append([float(ep["physics"]["efficiency"][-1]) for ep in episodes])
         power.append([float(ep["physics"]["power"].sum()) for ep in episodes])
-        returns.append(stage_return.get(index, math.nan))
-        stages.append(in_force.get(index, ""))
+        indices.append(index)
     if not inter:
         raise ValueError(f"{run.path} has no complete test evaluation (episodes/eval_*.npz)")
     order = np.argsort(inter, kind="stable")
+    kept, in_force = np.asarray(indices)[order], eval_stages(run)
     out = Outcome(run, comparison_case(run), [inter[i] for i in order], np.asarray(thrust)[order],
                   np.asarray(eta)[order], np.asarray(power)[order], labels or [], last,
-                  stages=[stages[i] for i in order], returns=[returns[i] for i in order], dropped=dropped)
+                  stages=[in_force.get(int(i), "") for i in kept],
+                  returns=[float(r) for r in eval_column(run, "test_return", kept)], dropped=dropped)
     out.used = out.interactions[-last:]
     return out
 
@@ -335,8 +340,9 @@ def evaluation_table(outcomes: Sequence[Outcome]) -> str:
     evaluation: columns are the scheduled interaction counts (:attr:`Outcome.scheduled`),
     rows per seed the mean over the test starts of sum C_T, sum C_P, the efficiency (the mean
     of each start's eta) and the test return under the reward stage in force, with that
-    stage where the run has more than one. These are ``eval.csv``'s ``test_*`` means, with failed evaluations
-    left out, so a learning curve in the README is a command's output, not arithmetic."""
+    stage where the run has more than one. These are ``eval.csv``'s ``test_*`` means, with
+    failed evaluations left out, so a learning curve in the README is a command's output,
+    not arithmetic."""
     parts = []
     for task, variant, group in groups(outcomes):
         grid = sorted({i for o in group for i in o.scheduled})
