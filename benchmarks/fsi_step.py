@@ -9,9 +9,10 @@ Timing (CPU time of this process, one thread; the machine is shared, so the load
 is recorded before and after, and every ratio is measured within the run):
 
 * ``episode``: whole ``aptrl/FinRay-v0`` episodes (default options, 80 control steps =
-  4000 numerical steps of 0.5 ms) of the unactuated ray and of the best-thrust sinusoid
-  (which takes sub-steps where its flow is fast), against the issue's target of 5 s and
-  the moonshot of 2 s.
+  4000 numerical steps of 0.5 ms) of the unactuated ray, of the best-thrust sinusoid, and of
+  a learned policy (``--policy-run``: its last test episode from rest, replayed) with each
+  sub-step split (``FinRayConfig.substep_split``: the default "fractional", and revision
+  3's "whole", which the run had), against the issue's target of 5 s and the moonshot of 2 s.
 * ``phases``: one step split into its phases (exclusive CPU time per step, averaged over
   ``--steps`` steps after a warm-up), by wrapping the solver's methods; the wrappers add
   ~1 us each.
@@ -158,14 +159,14 @@ def step_loop(config: FinRayConfig, steps: int, warm_up: int = 50) -> dict:
 def count_substeps(env) -> list[int]:
     """Count the sub-steps of ``env``'s simulation from now on: a one-item list, updated."""
     count = [0]
-    inner = env.sim.step
+    inner = env.sim.advance
 
-    def counting(epsilon: float):
-        r = inner(epsilon)
+    def counting(epsilons):
+        r = inner(epsilons)
         count[0] += r.substeps
         return r
 
-    env.sim.step = counting  # instance attribute: the env calls sim.step
+    env.sim.advance = counting  # instance attribute: the env calls sim.advance per control step
     return count
 
 
@@ -206,10 +207,11 @@ def last_evaluation(run_dir: Path) -> tuple | None:
     return run, index, load_episodes(files[index])
 
 
-def policy_episode(run_dir: Path) -> dict | None:
+def policy_episode(run_dir: Path, split: str) -> dict | None:
     """The last evaluation's test episode from rest of a FinRay-v0 run folder, its actions
-    replayed: the cost of an episode that training actually runs (a learned policy's offsets
-    switch, whip the tip and need sub-steps, unlike the sinusoids). None without the folder."""
+    replayed with the sub-step split ``split`` (``FinRayConfig.substep_split``): the cost of
+    an episode that training actually runs (a learned policy's offsets switch, whip the tip
+    and need sub-steps, unlike the sinusoids). None without the folder."""
     from aptrl.envs.finray import FinRayEnv
 
     last = last_evaluation(run_dir)
@@ -217,19 +219,22 @@ def policy_episode(run_dir: Path) -> dict | None:
         return None
     run, index, episodes = last
     ep = next((e for e in episodes if not e.get("options")), episodes[0])
-    env = FinRayEnv(**run.config.get("env_kwargs", {}))
+    kwargs = dict(run.config.get("env_kwargs", {}))
+    kwargs["solver"] = {**kwargs.get("solver", {}), "substep_split": split}
+    env = FinRayEnv(**kwargs)
     env.reset(options=ep.get("options") or None)
     substeps = count_substeps(env)
     start, start_wall = time.process_time(), time.perf_counter()
-    thrust = 0.0
+    thrust = power = 0.0
     for a in ep["actions"]:
         _, _, _, _, info = env.step(a)
-        thrust += info.get("thrust", 0.0)
+        thrust, power = thrust + info.get("thrust", 0.0), power + info.get("power", 0.0)
     where = run_dir.relative_to(REPO) if run_dir.is_relative_to(REPO) else run_dir
-    return {"case": "learned_policy", "run": str(where),
+    return {"case": f"learned_policy_{split}", "run": str(where), "substep_split": split,
             "evaluation": index, "cpu_s": time.process_time() - start, "wall_s": time.perf_counter() - start_wall,
             "numerical_steps": len(ep["actions"]) * env.n, "sub_steps": substeps[0], "total_thrust": thrust,
-            "stored_total_thrust": float(ep["physics"]["thrust"].sum()),
+            "total_power": power, "stored_total_thrust": float(ep["physics"]["thrust"].sum()),
+            "stored_total_power": float(ep["physics"]["power"].sum()),
             "mean_abs_action": float(np.abs(ep["actions"]).mean())}
 
 
@@ -372,9 +377,10 @@ def main() -> None:
             result["speedup_per_step_min"] = ref["step_cpu_ms_min"] / result["step"]["step_cpu_ms_min"]
         print(json.dumps(result["reference_step"]), flush=True)
     result["episodes"] = [episode(CASES[name]) | {"case": name} for name in ("unactuated", "best_thrust")]
-    learned = policy_episode(Path(args.policy_run))
-    if learned is not None:
-        result["episodes"].append(learned)
+    for split in simulation.SUBSTEP_SPLITS:  # the default, then revision 3's (which the run had)
+        learned = policy_episode(Path(args.policy_run), split)
+        if learned is not None:
+            result["episodes"].append(learned)
     for e in result["episodes"]:
         e["target_s"], e["moonshot_s"] = TARGET_S, MOONSHOT_S
         e["meets_target"], e["meets_moonshot"] = e["cpu_s"] <= TARGET_S, e["cpu_s"] <= MOONSHOT_S

@@ -14,6 +14,7 @@ from typing import Any
 
 import aptrl
 from aptrl.machine import cpu_summary
+from aptrl.solvers import revisions
 
 
 def git_commit() -> str:
@@ -45,4 +46,6 @@ def provenance() -> dict[str, Any]:
         "cpu": cpu_summary(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "argv": list(sys.argv),  # the command that made the result (``aptrl report`` shows it)
+        # the numerics that made it: a resume or replay rebuilds them (aptrl.envs.spec.recorded_kwargs)
+        "solver_revisions": {"fsi": revisions.FSI},
     }

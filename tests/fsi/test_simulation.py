@@ -127,7 +127,67 @@ def test_fast_flow_splits_a_step_into_sub_steps():
     assert np.max(np.abs(split_sim.fluid.divergence(s.u, s.v))) < 1e-10
 
 
-@pytest.mark.parametrize(("field", "value"), [("substep_cfl", 0.0), ("substep_cfl", 0.9), ("max_substeps", 0)])
+def _span(config: FinRayConfig, spans: int = 4, n: int = 20):
+    """``spans`` spans of ``n`` steps of the sinusoid through ``advance``: the simulation,
+    the span results and the length of every sub-step taken."""
+    sim = FinRaySimulation(config)
+    lengths: list[float] = []
+    inner = sim._substep
+    sim._substep = lambda dt, eps: (lengths.append(dt), inner(dt, eps))[1]
+    out = [sim.advance([sinusoid((k * n + j + 1) * config.dt) for j in range(n)]) for k in range(spans)]
+    return sim, out, np.array(lengths)
+
+
+def test_advance_within_the_bound_is_step_for_step():
+    """Below substep_cfl a span is the steps of dt, bit for bit, in either split."""
+    stepped = FinRaySimulation(COARSE)
+    thrust = power = 0.0
+    for k in range(40):
+        r = stepped.step(sinusoid((k + 1) * COARSE.dt))
+        thrust, power = thrust + r.thrust * COARSE.dt, power + r.power * COARSE.dt
+    for split in ("fractional", "whole"):
+        sim, spans, lengths = _span(dataclasses.replace(COARSE, substep_split=split), spans=2)
+        assert np.all(lengths == COARSE.dt) and sum(r.substeps for r in spans) == 40
+        # the same steps (the flow below is bit for bit); the sums differ in their order only
+        assert sum(r.thrust for r in spans) == pytest.approx(thrust, rel=1e-13)
+        assert sum(r.power for r in spans) == pytest.approx(power, rel=1e-13)
+        assert np.array_equal(sim.fluid.state.u, stepped.fluid.state.u)
+        assert sim.step_index == 40 and sim.epsilon == stepped.epsilon
+
+
+def test_fractional_sub_steps_are_fewer_and_land_on_the_span():
+    """Past substep_cfl (here set below the flow's CFL of 0.055-0.1 at dt) the fractional split
+    takes the fewest equal sub-steps of what is left of the span, none longer than dt and
+    none beyond the bound, and ends each span at its end on the prescribed root and
+    offset; the whole split takes ceil(CFL / substep_cfl) per step. Both integrate the
+    same thrust and power to within a time-step difference."""
+    low = dataclasses.replace(COARSE, substep_cfl=0.04)
+    whole_sim, whole, _ = _span(dataclasses.replace(low, substep_split="whole"))
+    sim, spans, lengths = _span(low)
+    assert sum(r.substeps for r in spans) < 0.85 * sum(r.substeps for r in whole)  # measured 145 and 178
+    assert np.all(lengths <= COARSE.dt * (1 + 1e-12)) and lengths.min() < COARSE.dt
+    assert sim.time == pytest.approx(80 * COARSE.dt, rel=1e-12) and sim.step_index == 80
+    assert sim.epsilon == sinusoid(80 * COARSE.dt)
+    np.testing.assert_allclose(sim.ray.positions[0], COARSE.motion.root_state(sim.time).position)
+    assert sim.fluid.cfl(lengths[-1]) <= 1.2 * low.substep_cfl  # the last piece's CFL, after it
+    s = sim.fluid.state
+    assert np.max(np.abs(sim.fluid.divergence(s.u, s.v))) < 1e-10
+    for key in ("thrust", "power"):
+        a = np.array([getattr(r, key) for r in whole[1:]])
+        b = np.array([getattr(r, key) for r in spans[1:]])
+        assert abs(b.sum() - a.sum()) <= 0.03 * np.abs(a).sum(), key
+
+
+def test_advance_refuses_an_empty_or_non_finite_path():
+    sim = FinRaySimulation(COARSE)
+    with pytest.raises(ValueError, match="at least one offset"):
+        sim.advance([])
+    with pytest.raises(ValueError, match="finite"):
+        sim.advance([0.0, float("nan")])
+
+
+@pytest.mark.parametrize(("field", "value"), [("substep_cfl", 0.0), ("substep_cfl", 0.9), ("max_substeps", 0),
+                                              ("substep_split", "half")])
 def test_bad_sub_step_settings_are_rejected(field, value):
     with pytest.raises(ValueError, match=field):
         dataclasses.replace(COARSE, **{field: value})

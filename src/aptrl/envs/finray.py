@@ -240,20 +240,16 @@ class FinRayEnv(gym.Env[np.ndarray, np.ndarray]):
     def advance(self, epsilons: np.ndarray) -> tuple[float, float, str]:
         """Run one control step with the offsets ``epsilons`` (one per numerical step, at
         each step's end). Returns thrust and power integrated over the step (physical
-        units) and an error message if the simulation diverged ('' otherwise)."""
+        units: F_T,i = int f_T dt, the rectangle rule on the (sub-)steps) and an error
+        message if the simulation diverged ('' otherwise; thrust and power are then 0)."""
         from aptrl.solvers.fsi.errors import SimulationDiverged
 
-        dt = self.config.dt
-        thrust = power = 0.0
-        for eps in epsilons:
-            try:
-                r = self.sim.step(float(eps))
-            except SimulationDiverged as exc:
-                return thrust, power, str(exc)
-            thrust += r.thrust * dt  # rectangle rule on the numerical steps: F_T,i = int f_T dt
-            power += r.power * dt
+        try:
+            r = self.sim.advance(epsilons)
+        except SimulationDiverged as exc:
+            return 0.0, 0.0, str(exc)
         self.epsilon = float(epsilons[-1])
-        return thrust, power, ""
+        return r.thrust, r.power, ""
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=np.float64).reshape(-1)

@@ -13,11 +13,9 @@ One concept per module:
 - :mod:`.plotting` - vorticity figures (matplotlib extra)
 """
 
+from ..revisions import FSI as REVISION  # the numerics' revision (:mod:`aptrl.solvers.revisions`)
 from .errors import SimulationDiverged
-from .simulation import FinRayConfig, FinRaySimulation, FlowFields, StepResult
+from .simulation import FinRayConfig, FinRaySimulation, FlowFields, SpanResult, StepResult
 
-#: Revision of the numerics: bumped whenever a change alters results beyond round-off, so
-#: that states cached from an earlier solver (e.g. FinRay-v0's periodic start) are rebuilt.
-REVISION = 3  # 2: sub-steps at high CFL; 3: core to 2 L downstream, far field growing by 40 % (125 x 124)
-
-__all__ = ["REVISION", "FinRayConfig", "FinRaySimulation", "FlowFields", "SimulationDiverged", "StepResult"]
+__all__ = ["REVISION", "FinRayConfig", "FinRaySimulation", "FlowFields", "SimulationDiverged", "SpanResult",
+           "StepResult"]

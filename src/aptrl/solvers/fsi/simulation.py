@@ -50,8 +50,12 @@ it out. From the second cycle on, cycle means depend sensitively on small
 perturbations (separated wake at Re 3690).
 
 Sub-steps: the advection is explicit, so when the flow speeds up (large root offsets
-whip the tip) a numerical step is split into equal sub-steps that keep the CFL number
-below ``substep_cfl`` (:class:`FinRayConfig`); the caller still sees one step of ``dt``.
+whip the tip) the steps are split into sub-steps that keep the CFL number below
+``substep_cfl`` (:class:`FinRayConfig`). :meth:`FinRaySimulation.step` splits one step
+of ``dt`` into whole parts; :meth:`FinRaySimulation.advance` (a span of steps, FinRay-v0's
+control step) by default splits what is left of the span into the fewest equal sub-steps
+the CFL allows (``substep_split = "fractional"``, solver revision 4), which a whipping tip
+needs about a third fewer of (docs/fsi.md, "Fractional sub-steps"); the caller sees the span.
 
 Sub-steps are also taken when the viscous number ``nu dt / h^2`` of a step is too large for
 the explicit step (a slower or smaller swimmer; the fin ray in water is at 3.5e-4), and a
@@ -84,6 +88,9 @@ from .fluid import MAX_VISCOUS_NUMBER, FlowBoundaries, FlowState, FluidSolver, s
 from .grid import Grid
 from .ib import CoupledForce, CouplingNotConverged, CouplingResult, Markers, StrongCoupling
 from .kinematics import PitchPlunge
+
+#: the ways :meth:`FinRaySimulation.advance` splits a span at high CFL (``FinRayConfig.substep_split``)
+SUBSTEP_SPLITS = ("fractional", "whole")
 
 
 @dataclass(frozen=True)
@@ -155,7 +162,17 @@ class FinRayConfig:
     step 3927 of such a case without sub-steps). The offset is interpolated linearly
     over the sub-steps; thrust and power are their time means."""
     max_substeps: int = 8
-    """Sub-steps per numerical step at most; beyond it ``max_cfl`` decides."""
+    """Sub-steps per numerical step at most (no sub-step shorter than ``dt / max_substeps``);
+    beyond it ``max_cfl`` decides."""
+    substep_split: str = "fractional"
+    """How :meth:`FinRaySimulation.advance` (a span of numerical steps: FinRay-v0's control
+    step) splits where the CFL number at ``dt`` exceeds ``substep_cfl``. ``"fractional"``
+    (solver revision 4): the fewest equal sub-steps of what is left of the span that keep the
+    CFL within the bound, none longer than ``dt``, chosen again after every sub-step, so a CFL
+    of 0.6 costs 1.2 sub-steps per numerical step. ``"whole"`` (revision 3): each numerical
+    step split into ``ceil(CFL / substep_cfl)`` equal parts, so a CFL of 0.6 costs 2, and
+    the sub-steps stay on the grid of ``dt``. Where the CFL stays within the bound both take
+    the same steps of ``dt``, bit for bit; :meth:`FinRaySimulation.step` always splits whole."""
     refresh_distance: float = 0.0
     """Cells a point may move before the coupling preconditioner is reassembled."""
 
@@ -172,6 +189,8 @@ class FinRayConfig:
             raise ValueError(f"substep_cfl must be in (0, max_cfl = {self.max_cfl}], got {self.substep_cfl}")
         if self.max_substeps < 1:
             raise ValueError(f"max_substeps must be >= 1, got {self.max_substeps}")
+        if self.substep_split not in SUBSTEP_SPLITS:
+            raise ValueError(f"substep_split must be one of {SUBSTEP_SPLITS}, got {self.substep_split!r}")
 
     @property
     def reynolds(self) -> float:
@@ -215,6 +234,27 @@ class StepResult:
     passes: int
     slip: float
     substeps: int = 1
+
+
+@dataclass(frozen=True)
+class SpanResult:
+    """What :meth:`FinRaySimulation.advance` returns for a span of numerical steps.
+
+    Attributes:
+        thrust: ``int T dt`` over the span (N s/m per unit span; the sum of sub-step thrust
+            times sub-step length).
+        power: ``int P dt`` over the span (J/m).
+        substeps: sub-steps taken; passes: structure linearisations (most in a sub-step);
+            slip: final ray-fluid slip (m/s, largest over sub-steps); iterations: coupling
+            corrections in the last passes (summed).
+    """
+
+    thrust: float
+    power: float
+    substeps: int
+    passes: int
+    slip: float
+    iterations: int
 
 
 @dataclass(frozen=True)
@@ -332,6 +372,60 @@ class FinRaySimulation:
             substeps=k,
         )
 
+    def advance(self, epsilons) -> SpanResult:
+        """Advance ``len(epsilons)`` numerical steps of ``dt``, the root offset reaching
+        ``epsilons[j]`` at the end of step ``j`` (linear in time within each step).
+
+        Where the CFL number stays within ``substep_cfl`` these are the steps of
+        :meth:`step`, bit for bit. Beyond it the span is split as ``substep_split`` says
+        (the config's note): with ``"fractional"`` the sub-steps leave the grid of ``dt``
+        and land on the span's end, and the offset is interpolated on the given path.
+        Raises :class:`SimulationDiverged` as :meth:`step` does, ValueError on an empty or
+        non-finite offset path.
+        """
+        path = np.asarray(epsilons, dtype=np.float64).reshape(-1)
+        if path.size == 0:
+            raise ValueError("advance needs at least one offset (one numerical step)")
+        if not np.all(np.isfinite(path)):
+            raise ValueError(f"root offsets must be finite, got {path}")
+        c = self.config
+        thrust = power = slip = 0.0
+        substeps = passes = iterations = 0
+        n, start_index = path.size, self.step_index
+        path = np.concatenate(([self.epsilon], path))
+        done = 0  # whole steps of dt taken on the grid
+        while done < n:
+            if self._cfl is None:
+                self._cfl = self.fluid.cfl(c.dt)
+            if c.substep_split == "whole" or self._substeps_needed(self._cfl) == 1:
+                r = self.step(float(path[done + 1]))
+                thrust, power = thrust + r.thrust * c.dt, power + r.power * c.dt
+                substeps, iterations = substeps + r.substeps, iterations + r.iterations
+                passes, slip = max(passes, r.passes), max(slip, r.slip)
+                done += 1
+                continue
+            # off the grid of dt from here to the span's end: the fewest equal pieces of what
+            # is left that the CFL allows (at least one per dt left), chosen after each piece
+            position = float(done)
+            while True:
+                left = n - position
+                pieces = self._pieces_needed(left, self._cfl)
+                position = float(n) if pieces == 1 else position + left / pieces
+                h = (left / pieces) * c.dt
+                j = min(int(position), n - 1)
+                epsilon = float(path[n] if pieces == 1 else path[j] + (path[j + 1] - path[j]) * (position - j))
+                sub_thrust, sub_power, sub_passes, sub_slip, sub_iterations = self._substep(h, epsilon)
+                thrust, power = thrust + sub_thrust * h, power + sub_power * h
+                substeps, iterations = substeps + 1, iterations + sub_iterations
+                passes, slip = max(passes, sub_passes), max(slip, sub_slip)
+                self.epsilon = epsilon
+                self.step_index = start_index + int(position)
+                if pieces == 1:
+                    break
+            done = n
+        return SpanResult(thrust=thrust, power=power, substeps=substeps, passes=passes, slip=slip,
+                          iterations=iterations)
+
     # -- stability envelope -------------------------------------------------------------------
     def _cfl_bound(self, dt: float, target: float) -> float:
         """``target`` (``substep_cfl`` or ``max_cfl``, chosen for inviscid flow) scaled down by
@@ -339,9 +433,12 @@ class FinRaySimulation:
         to 0 as ``nu dt / h^2`` rises to 1/8 (:func:`.fluid.stable_cfl`). The fin ray in water
         (``nu dt / h^2 = 3.5e-4``) keeps ``target``."""
         key = (dt, target)
-        if key not in self._bounds:  # a handful of (sub-)step lengths per run
-            self._bounds[key] = min(target, target * self.fluid.stable_cfl(dt) / stable_cfl(0.0))
-        return self._bounds[key]
+        bound = self._bounds.get(key)
+        if bound is None:
+            bound = min(target, target * self.fluid.stable_cfl(dt) / stable_cfl(0.0))
+            if len(self._bounds) < 64:  # the whole split's few lengths; fractional ones vary
+                self._bounds[key] = bound
+        return bound
 
     def _substeps_needed(self, cfl: float) -> int:
         """Fewest equal sub-steps of ``dt`` whose CFL ``cfl / k`` is within the sub-step bound
@@ -351,6 +448,17 @@ class FinRaySimulation:
         while k <= c.max_substeps and not cfl / k <= self._cfl_bound(c.dt / k, c.substep_cfl):
             k += 1
         return k
+
+    def _pieces_needed(self, left: float, cfl: float) -> int:
+        """Fewest equal pieces of ``left`` (in steps of ``dt``) none longer than ``dt`` whose CFL
+        ``cfl * left / pieces`` is within the sub-step bound; at most ``max_substeps`` per
+        ``dt`` (then ``max_cfl`` decides, as in :meth:`_substeps_needed`)."""
+        c = self.config
+        most = max(1, int(np.ceil(left * c.max_substeps - 1e-9)))
+        pieces = max(1, int(np.ceil(left - 1e-9)), int(np.ceil(left * cfl / c.substep_cfl - 1e-12)))
+        while pieces < most and not cfl * left / pieces <= self._cfl_bound(c.dt * left / pieces, c.substep_cfl):
+            pieces += 1
+        return min(pieces, most)
 
     def _check_envelope(self) -> None:
         """Refuse, before a run, a setup whose inflow alone is unstable even at the smallest
