@@ -11,8 +11,8 @@ is recorded before and after, and every ratio is measured within the run):
 * ``episode``: whole ``aptrl/FinRay-v0`` episodes (default options, 80 control steps =
   4000 numerical steps of 0.5 ms) of the unactuated ray, of the best-thrust sinusoid, and of
   a learned policy (``--policy-run``: its last test episode from rest, replayed) with each
-  sub-step split (``FinRayConfig.substep_split``: the default "fractional", and revision
-  3's "whole", which the run had), against the issue's target of 5 s and the moonshot of 2 s.
+  sub-step split (``FinRayConfig.substep_split``: the option "fractional", and the default
+  "whole", which the run had), against the issue's target of 5 s and the moonshot of 2 s.
 * ``phases``: one step split into its phases (exclusive CPU time per step, averaged over
   ``--steps`` steps after a warm-up), by wrapping the solver's methods; the wrappers add
   ~1 us each.
@@ -377,7 +377,7 @@ def main() -> None:
             result["speedup_per_step_min"] = ref["step_cpu_ms_min"] / result["step"]["step_cpu_ms_min"]
         print(json.dumps(result["reference_step"]), flush=True)
     result["episodes"] = [episode(CASES[name]) | {"case": name} for name in ("unactuated", "best_thrust")]
-    for split in simulation.SUBSTEP_SPLITS:  # the default, then revision 3's (which the run had)
+    for split in simulation.SUBSTEP_SPLITS:  # the option, then the default (which the run had)
         learned = policy_episode(Path(args.policy_run), split)
         if learned is not None:
             result["episodes"].append(learned)

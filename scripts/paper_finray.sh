@@ -36,11 +36,7 @@ CAL=$here/docs/results/baseline-finray/calibration.json
 common=(finray --strategy apt --workers 2 --interactions 60000 --progress false
         --agent.hidden 512,512 --agent.batch-size 256
         --schedule.learning-starts 800 --schedule.random-steps 800 --schedule.max-utd 2
-        --eval.every 6000 --eval.episodes 3 --eval.reset-options "$START" --checkpoint-interval 120
-        --env-kwargs '{"solver": {"substep_split": "whole"}}')
-# The campaign began on FSI solver revision 3, whose sub-steps split each numerical step whole;
-# its later runs keep that split (the default since revision 4 is "fractional", docs/fsi.md), so
-# that all of them are comparable. Runs begun earlier keep it through their records on resume.
+        --eval.every 6000 --eval.episodes 3 --eval.reset-options "$START" --checkpoint-interval 120)
 SWITCH=30000  # gslf's switch at half of the 60,000
 # the newest state of run folder $1 below $SWITCH interactions (empty if none)
 state_before_switch() {

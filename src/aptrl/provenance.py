@@ -46,6 +46,6 @@ def provenance() -> dict[str, Any]:
         "cpu": cpu_summary(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "argv": list(sys.argv),  # the command that made the result (``aptrl report`` shows it)
-        # the numerics that made it: a resume or replay rebuilds them (aptrl.envs.spec.recorded_kwargs)
+        # the numerics that made it (aptrl.solvers.revisions)
         "solver_revisions": {"fsi": revisions.FSI},
     }

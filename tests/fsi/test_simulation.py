@@ -162,8 +162,8 @@ def test_fractional_sub_steps_are_fewer_and_land_on_the_span():
     offset; the whole split takes ceil(CFL / substep_cfl) per step. Both integrate the
     same thrust and power to within a time-step difference."""
     low = dataclasses.replace(COARSE, substep_cfl=0.04)
-    whole_sim, whole, _ = _span(dataclasses.replace(low, substep_split="whole"))
-    sim, spans, lengths = _span(low)
+    whole_sim, whole, _ = _span(low)  # the default split
+    sim, spans, lengths = _span(dataclasses.replace(low, substep_split="fractional"))
     assert sum(r.substeps for r in spans) < 0.85 * sum(r.substeps for r in whole)  # measured 145 and 178
     assert np.all(lengths <= COARSE.dt * (1 + 1e-12)) and lengths.min() < COARSE.dt
     assert sim.time == pytest.approx(80 * COARSE.dt, rel=1e-12) and sim.step_index == 80

@@ -65,13 +65,11 @@ def _drive(env: Any, n_steps: int, step: Callable[[int], tuple[Any, ...]], snaps
 
 
 def make_env(run: Run) -> Any:
-    """A fresh environment exactly as the run's evaluator made it (no simulated step cost),
-    with the numerics of the solver revisions it recorded (:func:`~aptrl.envs.spec.recorded_kwargs`)."""
-    from aptrl.envs.spec import EnvSpec, recorded_kwargs
+    """A fresh environment exactly as the run's evaluator made it (no simulated step cost)."""
+    from aptrl.envs.spec import EnvSpec
 
     cfg = run.config
-    kwargs = recorded_kwargs(str(cfg["env"]), dict(cfg.get("env_kwargs", {})), run.meta.get("solver_revisions"))
-    env = EnvSpec(str(cfg["env"]), kwargs).make(with_cost=False).unwrapped
+    env = EnvSpec(str(cfg["env"]), dict(cfg.get("env_kwargs", {}))).make(with_cost=False).unwrapped
     if not hasattr(env, "sim") or not hasattr(env, "step_prescribed"):
         raise ValueError(f"{run.path}: replay needs a FinRay-v0 run, its env is {cfg['env']!r}")
     return env

@@ -31,19 +31,3 @@ class EnvSpec:
 
             env = SimulatedCost(env, self.step_cost, self.step_cost_sigma, seed=cost_seed)
         return env
-
-
-def recorded_kwargs(env_id: str, kwargs: dict[str, Any], revisions: dict[str, Any] | None) -> dict[str, Any]:
-    """The arguments that rebuild a recorded run's environment with the numerics it had.
-
-    ``revisions`` is the run's ``solver_revisions`` (its ``config.json``; None for a run
-    recorded before they were). A FinRay-v0 run of an FSI solver revision before 4 split its
-    sub-steps whole (``FinRayConfig.substep_split``), so it goes on, or is replayed, so; an
-    explicit ``solver`` argument wins. Other environments' arguments are returned as given.
-    """
-    out = dict(kwargs)
-    if env_id.split("/")[-1] == "FinRay-v0" and int((revisions or {}).get("fsi", 3)) < 4:
-        solver = dict(out.get("solver") or {})
-        solver.setdefault("substep_split", "whole")
-        out["solver"] = solver
-    return out

@@ -91,8 +91,7 @@ def fork(source: str | Path, out: str | Path, reward: str | None = None, interac
         raise FileExistsError(f"{dst} already exists and is not empty; choose another --out")
     saved = json.loads((src / "config.json").read_text())
     old_reward, old_budget = str(saved["config"].get("reward", "")), int(saved["config"]["interactions"])
-    values = continued_values(saved["config"], dst, interactions, time_limit, reward,
-                              revisions=saved.get("solver_revisions"))
+    values = continued_values(saved["config"], dst, interactions, time_limit, reward)
     cfg = from_dict(TrainConfig, values)  # a bad reward or budget is refused here, before any copy
     cfg.validate()
 

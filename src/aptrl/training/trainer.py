@@ -17,7 +17,7 @@ from typing import Any
 
 from aptrl.config import from_dict, to_dict
 from aptrl.envs.rewards import RewardSchedule
-from aptrl.envs.spec import EnvSpec, recorded_kwargs
+from aptrl.envs.spec import EnvSpec
 from aptrl.training.checkpointer import Checkpointer
 from aptrl.training.config import TrainConfig
 from aptrl.training.learner import Learner, learner_threads
@@ -210,21 +210,17 @@ def resume(run_dir: str | Path, interactions: int | None = None, time_limit: flo
 
     refuse_kept_only(run_dir)
     meta = json.loads((Path(run_dir) / "config.json").read_text())
-    cfg = from_dict(TrainConfig, continued_values(meta["config"], run_dir, interactions, time_limit,
-                                                  revisions=meta.get("solver_revisions")))
+    cfg = from_dict(TrainConfig, continued_values(meta["config"], run_dir, interactions, time_limit))
     return Trainer(cfg, resume=True).run()
 
 
 def continued_values(saved: dict[str, Any], out: str | Path, interactions: int | None = None,
-                     time_limit: float | None = None, reward: str | None = None,
-                     revisions: dict[str, Any] | None = None) -> dict[str, Any]:
+                     time_limit: float | None = None, reward: str | None = None) -> dict[str, Any]:
     """The config values of a run that goes on from ``saved`` (a ``config.json`` "config") in
     ``out``, with new totals and, for a fork, another reward; for :func:`resume` and
-    :func:`~aptrl.training.fork.fork`. The environment keeps the numerics of the solver
-    ``revisions`` the run recorded (:func:`~aptrl.envs.spec.recorded_kwargs`)."""
+    :func:`~aptrl.training.fork.fork`."""
     values = dict(saved)
     values.pop("env_info", None)
-    values["env_kwargs"] = recorded_kwargs(str(values["env"]), dict(values.get("env_kwargs") or {}), revisions)
     values["out"] = str(out)
     if interactions is not None:
         if reward is None and str(values.get("reward", "")).strip() == "gslf":

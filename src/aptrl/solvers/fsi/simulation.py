@@ -51,11 +51,11 @@ perturbations (separated wake at Re 3690).
 
 Sub-steps: the advection is explicit, so when the flow speeds up (large root offsets
 whip the tip) the steps are split into sub-steps that keep the CFL number below
-``substep_cfl`` (:class:`FinRayConfig`). :meth:`FinRaySimulation.step` splits one step
-of ``dt`` into whole parts; :meth:`FinRaySimulation.advance` (a span of steps, FinRay-v0's
-control step) by default splits what is left of the span into the fewest equal sub-steps
-the CFL allows (``substep_split = "fractional"``, solver revision 4), which a whipping tip
-needs about a third fewer of (docs/fsi.md, "Fractional sub-steps"); the caller sees the span.
+``substep_cfl`` (:class:`FinRayConfig`): each step of ``dt`` into whole parts. As an
+option (``substep_split = "fractional"``), :meth:`FinRaySimulation.advance` (a span of
+steps, FinRay-v0's control step) splits what is left of the span into the fewest equal
+sub-steps the CFL allows, a third fewer for a whipping tip, at some accuracy in the fastest
+flows (docs/fsi.md, "Fractional sub-steps"); the caller sees the span.
 
 Sub-steps are also taken when the viscous number ``nu dt / h^2`` of a step is too large for
 the explicit step (a slower or smaller swimmer; the fin ray in water is at 3.5e-4), and a
@@ -164,15 +164,18 @@ class FinRayConfig:
     max_substeps: int = 8
     """Sub-steps per numerical step at most (no sub-step shorter than ``dt / max_substeps``);
     beyond it ``max_cfl`` decides."""
-    substep_split: str = "fractional"
+    substep_split: str = "whole"
     """How :meth:`FinRaySimulation.advance` (a span of numerical steps: FinRay-v0's control
-    step) splits where the CFL number at ``dt`` exceeds ``substep_cfl``. ``"fractional"``
-    (solver revision 4): the fewest equal sub-steps of what is left of the span that keep the
-    CFL within the bound, none longer than ``dt``, chosen again after every sub-step, so a CFL
-    of 0.6 costs 1.2 sub-steps per numerical step. ``"whole"`` (revision 3): each numerical
-    step split into ``ceil(CFL / substep_cfl)`` equal parts, so a CFL of 0.6 costs 2, and
-    the sub-steps stay on the grid of ``dt``. Where the CFL stays within the bound both take
-    the same steps of ``dt``, bit for bit; :meth:`FinRaySimulation.step` always splits whole."""
+    step) splits where the CFL number at ``dt`` exceeds ``substep_cfl``. ``"whole"`` (the
+    default): each numerical step into ``ceil(CFL / substep_cfl)`` equal parts, on the grid of
+    ``dt``, so a CFL of 0.6 costs 2 sub-steps. ``"fractional"`` (an option): the fewest equal
+    sub-steps of what is left of the span that keep the CFL within the bound, none longer
+    than ``dt``, chosen again after every sub-step, so a CFL of 0.6 costs 1.2; a learned
+    bang-bang policy's episode then takes 0.83x the CPU time, but its fast steps are up to
+    twice as long, and in the most violent sinusoids (epsilon0 >= 0.0062) the results lie
+    farther from a half-step reference than the whole split's (docs/fsi.md, "Fractional
+    sub-steps"). Where the CFL stays within the bound both take the same steps of ``dt``, bit
+    for bit; :meth:`FinRaySimulation.step` always splits whole."""
     refresh_distance: float = 0.0
     """Cells a point may move before the coupling preconditioner is reassembled."""
 

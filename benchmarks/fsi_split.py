@@ -1,0 +1,115 @@
+"""How the sub-step split changes results (``FinRayConfig.substep_split``; docs/fsi.md "Fractional sub-steps").
+
+    python benchmarks/fsi_split.py                      # the sinusoids below, three ways (~3 min on 2 cores)
+    python benchmarks/fsi_split.py --grid-a DIR --grid-b DIR   # also: compare two baseline grid folders
+
+Each sinusoid of ``CASES`` runs as a whole FinRay-v0 episode (``aptrl.baselines.sinusoid.run_case``)
+with ``FinRayConfig.substep_split = "whole"`` (the default), ``"fractional"`` (the option)
+and, as the time-step reference, ``"whole"`` at dt / 2 (100 numerical steps per control
+step, half the action scale): four-cycle sum C_T and sum C_P of each, and the distance of the
+two splits from the half step. The cases are baseline sinusoids whose flow passes the sub-step
+bound (epsilon0 >= 0.0042 at phases 135-315 deg) and the best-thrust one of the grid.
+
+``--grid-a/--grid-b``: per case of two ``aptrl baseline`` folders (e.g. the committed grid
+and one rerun with ``--env-kwargs '{"solver": {"substep_split": "fractional"}}'``), the change
+of sum C_T (also relative to the case's sum C_P, the force scale) and of sum C_P, for the
+cases that differ by more than 1e-5.
+
+Writes ``benchmarks/results/fsi_split.json``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"  # one core per episode, as an env worker runs
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from aptrl.machine import cpu_summary  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+REPO = Path(__file__).resolve().parent.parent
+CASES = [(0.0042, 225.0), (0.0046, 180.0), (0.005, 135.0), (0.005, 180.0), (0.005, 225.0), (0.0062, 180.0),
+         (0.0062, 225.0), (0.007, 135.0), (0.007, 180.0), (0.0038, 270.0)]
+WAYS = {
+    "whole": {"solver": {"substep_split": "whole"}},
+    "fractional": {"solver": {"substep_split": "fractional"}},
+    "half_dt": {"steps_per_control": 100, "action_scale": 1.57e-5, "solver": {"dt": 2.5e-4, "substep_split": "whole"}},
+}
+
+
+def one(job: tuple[tuple[float, float], str]) -> dict:
+    from aptrl.baselines.sinusoid import Case, run_case
+
+    case, way = job
+    r = run_case(Case(*case), WAYS[way])
+    return {"epsilon0": case[0], "phi_deg": case[1], "way": way, "total_thrust": r["total_thrust"],
+            "total_power": r["total_power"], "failed": r["failed"], "seconds": r["seconds"]}
+
+
+def compare_grids(a: Path, b: Path) -> dict:
+    rows, same = [], 0
+    for fa in sorted((a / "cases").glob("*.json")):
+        fb = b / "cases" / fa.name
+        if not fb.exists():
+            continue
+        ra, rb = json.loads(fa.read_text()), json.loads(fb.read_text())
+        power = abs(ra["total_power"]) or 1.0
+        d_thrust = rb["total_thrust"] - ra["total_thrust"]
+        d_power = (rb["total_power"] - ra["total_power"]) / power
+        if abs(d_thrust) / power < 1e-5 and abs(d_power) < 1e-5:
+            same += 1
+            continue
+        rows.append({"case": fa.stem, "thrust_a": ra["total_thrust"], "thrust_b": rb["total_thrust"],
+                     "thrust_change_of_power": d_thrust / power, "power_change": d_power,
+                     "efficiency_a": ra["efficiency"], "efficiency_b": rb["efficiency"]})
+    rows.sort(key=lambda r: -abs(r["thrust_change_of_power"]))
+    return {"a": str(a), "b": str(b), "within_1e-5": same, "moved": rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--grid-a", default="", help="a baseline folder (e.g. docs/results/baseline-finray)")
+    parser.add_argument("--grid-b", default="", help="another baseline folder to compare with it")
+    args = parser.parse_args()
+    jobs = [(case, way) for case in CASES for way in WAYS]
+    with ProcessPoolExecutor(args.workers) as pool:
+        runs = list(pool.map(one, jobs))
+    cases = []
+    for case in CASES:
+        by = {r["way"]: r for r in runs if (r["epsilon0"], r["phi_deg"]) == case}
+        ref = by["half_dt"]
+        row = {"epsilon0": case[0], "phi_deg": case[1]}
+        for way, r in by.items():
+            row[way] = {"total_thrust": r["total_thrust"], "total_power": r["total_power"], "failed": r["failed"]}
+            if way != "half_dt":
+                row[way]["thrust_from_half_dt"] = r["total_thrust"] - ref["total_thrust"]
+                row[way]["power_from_half_dt"] = (r["total_power"] - ref["total_power"]) / ref["total_power"]
+        cases.append(row)
+        print(json.dumps(row), flush=True)
+    result: dict = {"meta": {"cpu": cpu_summary(), "command": "python benchmarks/fsi_split.py " + " ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v and k.startswith("grid")),
+        "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+                                     capture_output=True, text=True).stdout.strip()},
+        "cases": cases}
+    for way in ("whole", "fractional"):
+        d = [abs(c[way]["thrust_from_half_dt"]) for c in cases]
+        p = [abs(c[way]["power_from_half_dt"]) for c in cases]
+        result[f"{way}_mean_abs_thrust_from_half_dt"] = sum(d) / len(d)
+        result[f"{way}_mean_abs_power_from_half_dt"] = sum(p) / len(p)
+    if args.grid_a and args.grid_b:
+        result["grids"] = compare_grids(Path(args.grid_a), Path(args.grid_b))
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "fsi_split.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in result.items() if k.endswith("half_dt")}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
