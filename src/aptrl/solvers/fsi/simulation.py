@@ -348,9 +348,7 @@ class FinRaySimulation:
         immersed-boundary kernel fits.
         """
         c = self.config
-        if self._cfl is None:
-            self._cfl = self.fluid.cfl(c.dt)
-        k = min(c.max_substeps, self._substeps_needed(self._cfl))
+        k = self._substeps_needed(self._nominal_cfl())
         h = c.dt / k
         start_epsilon = self.epsilon
         thrust = power = slip = 0.0
@@ -397,35 +395,29 @@ class FinRaySimulation:
         n, start_index = path.size, self.step_index
         path = np.concatenate(([self.epsilon], path))
         done = 0  # whole steps of dt taken on the grid
-        while done < n:
-            if self._cfl is None:
-                self._cfl = self.fluid.cfl(c.dt)
-            if c.substep_split == "whole" or self._substeps_needed(self._cfl) == 1:
-                r = self.step(float(path[done + 1]))
-                thrust, power = thrust + r.thrust * c.dt, power + r.power * c.dt
-                substeps, iterations = substeps + r.substeps, iterations + r.iterations
-                passes, slip = max(passes, r.passes), max(slip, r.slip)
-                done += 1
-                continue
-            # off the grid of dt from here to the span's end: the fewest equal pieces of what
-            # is left that the CFL allows (at least one per dt left), chosen after each piece
-            position = float(done)
-            while True:
-                left = n - position
-                pieces = self._pieces_needed(left, self._cfl)
-                position = float(n) if pieces == 1 else position + left / pieces
-                h = (left / pieces) * c.dt
-                j = min(int(position), n - 1)
-                epsilon = float(path[n] if pieces == 1 else path[j] + (path[j + 1] - path[j]) * (position - j))
-                sub_thrust, sub_power, sub_passes, sub_slip, sub_iterations = self._substep(h, epsilon)
-                thrust, power = thrust + sub_thrust * h, power + sub_power * h
-                substeps, iterations = substeps + 1, iterations + sub_iterations
-                passes, slip = max(passes, sub_passes), max(slip, sub_slip)
-                self.epsilon = epsilon
-                self.step_index = start_index + int(position)
-                if pieces == 1:
-                    break
-            done = n
+        while done < n and (c.substep_split == "whole" or self._substeps_needed(self._nominal_cfl()) == 1):
+            r = self.step(float(path[done + 1]))
+            thrust, power = thrust + r.thrust * c.dt, power + r.power * c.dt
+            substeps, iterations = substeps + r.substeps, iterations + r.iterations
+            passes, slip = max(passes, r.passes), max(slip, r.slip)
+            done += 1
+        # "fractional", past the bound: off the grid of dt from here to the span's end, the
+        # fewest equal pieces of what is left that the CFL allows (at least one per dt left),
+        # chosen after each piece; the last one lands on the span's end exactly
+        position = float(done)
+        while position < n:
+            left = n - position
+            pieces = self._substeps_needed(self._nominal_cfl(), left)
+            position = float(n) if pieces == 1 else position + left / pieces
+            h = (left / pieces) * c.dt
+            j = min(int(position), n - 1)
+            epsilon = float(path[n] if pieces == 1 else path[j] + (path[j + 1] - path[j]) * (position - j))
+            sub_thrust, sub_power, sub_passes, sub_slip, sub_iterations = self._substep(h, epsilon)
+            thrust, power = thrust + sub_thrust * h, power + sub_power * h
+            substeps, iterations = substeps + 1, iterations + sub_iterations
+            passes, slip = max(passes, sub_passes), max(slip, sub_slip)
+            self.epsilon = epsilon
+            self.step_index = start_index + int(position)
         return SpanResult(thrust=thrust, power=power, substeps=substeps, passes=passes, slip=slip,
                           iterations=iterations)
 
@@ -443,25 +435,22 @@ class FinRaySimulation:
                 self._bounds[key] = bound
         return bound
 
-    def _substeps_needed(self, cfl: float) -> int:
-        """Fewest equal sub-steps of ``dt`` whose CFL ``cfl / k`` is within the sub-step bound
-        (``max_substeps + 1`` if none up to ``max_substeps`` is)."""
-        c = self.config
-        k = max(1, int(np.ceil(cfl / c.substep_cfl - 1e-12)))
-        while k <= c.max_substeps and not cfl / k <= self._cfl_bound(c.dt / k, c.substep_cfl):
-            k += 1
-        return k
+    def _nominal_cfl(self) -> float:
+        """The flow's CFL number at ``dt`` (after the last step; computed when unknown)."""
+        if self._cfl is None:
+            self._cfl = self.fluid.cfl(self.config.dt)
+        return self._cfl
 
-    def _pieces_needed(self, left: float, cfl: float) -> int:
-        """Fewest equal pieces of ``left`` (in steps of ``dt``) none longer than ``dt`` whose CFL
-        ``cfl * left / pieces`` is within the sub-step bound; at most ``max_substeps`` per
-        ``dt`` (then ``max_cfl`` decides, as in :meth:`_substeps_needed`)."""
+    def _substeps_needed(self, cfl: float, left: float = 1.0) -> int:
+        """Fewest equal sub-steps of a span of ``left`` steps of ``dt`` (one step by default),
+        none longer than ``dt``, whose CFL ``cfl * left / k`` is within the sub-step bound; at
+        most ``max_substeps`` per ``dt`` (then ``max_cfl`` decides, :meth:`_check`)."""
         c = self.config
         most = max(1, int(np.ceil(left * c.max_substeps - 1e-9)))
-        pieces = max(1, int(np.ceil(left - 1e-9)), int(np.ceil(left * cfl / c.substep_cfl - 1e-12)))
-        while pieces < most and not cfl * left / pieces <= self._cfl_bound(c.dt * left / pieces, c.substep_cfl):
-            pieces += 1
-        return min(pieces, most)
+        k = max(1, int(np.ceil(left - 1e-9)), int(np.ceil(left * cfl / c.substep_cfl - 1e-12)))
+        while k < most and not cfl * left / k <= self._cfl_bound(c.dt * left / k, c.substep_cfl):
+            k += 1
+        return min(k, most)
 
     def _check_envelope(self) -> None:
         """Refuse, before a run, a setup whose inflow alone is unstable even at the smallest
