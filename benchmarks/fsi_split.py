@@ -10,6 +10,9 @@ step, half the action scale): four-cycle sum C_T and sum C_P of each, and the di
 two splits from the half step. The cases are baseline sinusoids whose flow passes the sub-step
 bound (epsilon0 >= 0.0042 at phases 135-315 deg) and the best-thrust one of the grid.
 
+``--policy-run``: the same three ways for a learned policy, the last test episode from rest
+of a run folder (default ``docs/results/p13-thrust-s0``), with its sub-steps.
+
 ``--grid-a/--grid-b``: per case of two ``aptrl baseline`` folders (e.g. the committed grid
 and one rerun with ``--env-kwargs '{"solver": {"substep_split": "fractional"}}'``), the change
 of sum C_T (also relative to the case's sum C_P, the force scale) and of sum C_P, for the
@@ -42,6 +45,39 @@ WAYS = {
     "fractional": {"solver": {"substep_split": "fractional"}},
     "half_dt": {"steps_per_control": 100, "action_scale": 1.57e-5, "solver": {"dt": 2.5e-4, "substep_split": "whole"}},
 }
+
+
+def policy(job: tuple[str, str]) -> dict:
+    """The last evaluation's test episode from rest of run folder ``run_dir``, its actions
+    replayed the way ``way`` says (at dt / 2 each action spread over 100 steps)."""
+    import numpy as np
+
+    from aptrl.envs.finray import FinRayEnv
+    from fsi_step import last_evaluation
+
+    run_dir, way = job
+    last = last_evaluation(Path(run_dir))
+    if last is None:
+        raise FileNotFoundError(f"{run_dir} has no evaluation episodes")
+    run, index, episodes = last
+    ep = next((e for e in episodes if not e.get("options")), episodes[0])
+    env = FinRayEnv(**{**run.config.get("env_kwargs", {}), **WAYS[way]})
+    env.reset(options=ep.get("options") or None)
+    substeps = thrust = power = 0.0
+    inner = env.sim.advance
+
+    def counted(epsilons):
+        nonlocal substeps
+        r = inner(epsilons)
+        substeps += r.substeps
+        return r
+
+    env.sim.advance = counted
+    for a in ep["actions"]:
+        _, _, _, _, info = env.step(np.asarray(a))
+        thrust, power = thrust + info.get("thrust", 0.0), power + info.get("power", 0.0)
+    return {"run": run_dir, "evaluation": index, "way": way, "total_thrust": thrust, "total_power": power,
+            "sub_steps": int(substeps)}
 
 
 def one(job: tuple[tuple[float, float], str]) -> dict:
@@ -78,10 +114,14 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--grid-a", default="", help="a baseline folder (e.g. docs/results/baseline-finray)")
     parser.add_argument("--grid-b", default="", help="another baseline folder to compare with it")
+    parser.add_argument("--policy-run", default=str(REPO / "docs" / "results" / "p13-thrust-s0"),
+                        help="a FinRay-v0 run folder whose last test episode from rest is replayed three ways")
     args = parser.parse_args()
     jobs = [(case, way) for case in CASES for way in WAYS]
     with ProcessPoolExecutor(args.workers) as pool:
+        policy_runs = pool.map(policy, [(args.policy_run, way) for way in WAYS])
         runs = list(pool.map(one, jobs))
+        learned = {r["way"]: r for r in policy_runs}
     cases = []
     for case in CASES:
         by = {r["way"]: r for r in runs if (r["epsilon0"], r["phi_deg"]) == case}
@@ -98,7 +138,7 @@ def main() -> None:
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v and k.startswith("grid")),
         "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
                                      capture_output=True, text=True).stdout.strip()},
-        "cases": cases}
+        "learned_policy": learned, "cases": cases}
     for way in ("whole", "fractional"):
         d = [abs(c[way]["thrust_from_half_dt"]) for c in cases]
         p = [abs(c[way]["power_from_half_dt"]) for c in cases]
