@@ -123,3 +123,39 @@ def test_a_source_given_on_its_box(grid_name, method):
     whole = solver.solve(rhs)
     from_box = solver.synthesise(solver.solve_spectral(block, (xs, ys)))
     assert np.max(np.abs(from_box - whole)) <= 1e-10 * np.max(np.abs(whole))
+
+
+@pytest.mark.parametrize("sides", [("neumann", "neumann"), ("dirichlet", "dirichlet")])
+def test_mirror_symmetric_direction_is_folded_and_equals_its_dense_basis(sides):
+    """Mirror-symmetric cells (the fin ray's cross-stream direction) apply the basis as two
+    half-size products on folded data; the result is the dense basis's to round-off, for one
+    field and for a batch, along either axis."""
+    from aptrl.solvers.fsi.poisson import _apply, _Diagonalisation1D
+
+    faces = GRIDS["stretched"].yf
+    d = _Diagonalisation1D.build(faces, sides, "dense")
+    assert d.fold is not None
+    n = faces.size - 1
+    np.testing.assert_allclose(d.B @ d.F, np.eye(n), atol=1e-12)
+    # the eigenvalues are those of the unfolded operator (another order: even modes, then odd)
+    unfolded = _Diagonalisation1D.build(faces * (1 + 1e-9 * np.linspace(0, 1, faces.size)), sides, "dense")
+    assert unfolded.fold is None
+    scale = np.abs(unfolded.eigenvalues).max()  # (the zero mode of the Neumann sides: round-off)
+    np.testing.assert_allclose(np.sort(d.eigenvalues), np.sort(unfolded.eigenvalues), rtol=1e-6, atol=1e-12 * scale)
+    rng = np.random.default_rng(3)
+    for a, axis in ((rng.standard_normal((7, n)), -1), (rng.standard_normal((n, 5)), -2),
+                    (rng.standard_normal((3, 4, n)), -1)):
+        for folded, matrix in ((d.forward(a, axis), d.F), (d.backward(a, axis), d.B)):
+            dense = _apply(matrix, a, axis)
+            assert np.max(np.abs(folded - dense)) <= 1e-13 * np.max(np.abs(dense))
+
+
+def test_fold_needs_an_even_count_equal_sides_and_mirrored_widths():
+    from aptrl.solvers.fsi.poisson import _mirror_symmetric
+
+    width = np.array([2.0, 1.0, 1.0, 2.0])
+    assert _mirror_symmetric(width, ("neumann", "neumann"))
+    assert not _mirror_symmetric(width, ("neumann", "dirichlet"))
+    assert not _mirror_symmetric(width, ("periodic", "periodic"))
+    assert not _mirror_symmetric(np.array([2.0, 1.0, 2.0]), ("neumann", "neumann"))
+    assert not _mirror_symmetric(np.array([2.0, 1.0, 1.0, 2.1]), ("neumann", "neumann"))

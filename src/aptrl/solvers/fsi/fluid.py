@@ -287,6 +287,28 @@ def _courant_rate(u, v, inv_dx, inv_dy):
     return rate
 
 
+@numba.njit(cache=True, fastmath={"contract", "reassoc"})  # not nnan/ninf: the sum must see them
+def _courant_rate_or_nan(u, v, inv_dx, inv_dy):  # pragma: no cover
+    """:func:`_courant_rate`, or NaN if any physical face of ``u``, ``v`` is not finite (a
+    NaN, or an overflow to inf): the blow-up check and the CFL number in one pass."""
+    nx, ny = inv_dx.size, inv_dy.size
+    rate = 0.0
+    total = 0.0
+    for i in range(nx):
+        for j in range(ny):
+            a = max(abs(u[i + G, j + G]), abs(u[i + G + 1, j + G])) * inv_dx[i]
+            b = max(abs(v[i + G, j + G]), abs(v[i + G, j + G + 1])) * inv_dy[j]
+            rate = max(rate, a + b)
+            total += u[i + G, j + G] + v[i + G, j + G]
+    for j in range(ny):
+        total += u[nx + G, j + G]
+    for i in range(nx):
+        total += v[i + G, ny + G]
+    if not np.isfinite(total):
+        return np.nan
+    return rate
+
+
 @numba.njit(cache=True)
 def _subtract_gradient(u, v, phi, inv_cx, inv_cy):
     """``u -= G phi`` on the interior faces of ghosted ``u``, ``v`` (in place);
@@ -653,9 +675,8 @@ class FluidSolver:
     def cfl(self, dt: float | None = None) -> float:
         """Advective Courant number ``dt max(|u|/dx + |v|/dy)`` over the cells (default: nominal dt)."""
         s = self.state
-        if not np.isfinite(np.add.reduce(s.u, axis=None) + np.add.reduce(s.v, axis=None)):
-            return float("nan")  # a NaN or an overflow anywhere: the blow-up check sees it
-        return (self.dt if dt is None else dt) * _courant_rate(s.u, s.v, self._inv_dx, self._inv_dy)
+        # NaN for a NaN or an overflow on any face: the blow-up check sees it
+        return (self.dt if dt is None else dt) * _courant_rate_or_nan(s.u, s.v, self._inv_dx, self._inv_dy)
 
     def vorticity(self) -> np.ndarray:
         """``dv/dx - du/dy`` at the cell corners, ``(nx + 1, ny + 1)`` (ghosts filled first)."""

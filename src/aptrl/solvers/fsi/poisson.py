@@ -108,6 +108,7 @@ class _Diagonalisation1D:
     forward_matrix: np.ndarray | None = None  # dense F, or None for a transform
     backward_matrix: np.ndarray | None = None
     transform: tuple | None = None  # (forward, backward, type)
+    fold: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # (Fe, Fo, Be, Bo), see build
 
     @classmethod
     def build(cls, faces: np.ndarray, sides: tuple[Side, Side], method: str) -> _Diagonalisation1D:
@@ -123,10 +124,33 @@ class _Diagonalisation1D:
         w_half = np.sqrt(width)
         S = (A.toarray() * w_half[:, None]) / w_half[None, :]
         S = 0.5 * (S + S.T)
-        lam, Q = np.linalg.eigh(S)
-        forward = np.ascontiguousarray(Q.T * w_half[None, :])
-        backward = np.ascontiguousarray(Q / w_half[:, None])
-        return cls(lam, forward_matrix=forward, backward_matrix=backward)
+        if not _mirror_symmetric(width, sides):
+            lam, Q = np.linalg.eigh(S)
+            forward = np.ascontiguousarray(Q.T * w_half[None, :])
+            backward = np.ascontiguousarray(Q / w_half[:, None])
+            return cls(lam, forward_matrix=forward, backward_matrix=backward)
+        # Mirror-symmetric cells and sides (the fin ray's cross-stream direction): the
+        # operator commutes with the reflection J, so its eigenvectors are even, [x; J x] / sqrt 2,
+        # or odd, [x; -J x] / sqrt 2, with x an eigenvector of the half-size S_11 +- S_12 J.
+        # Applying the basis then folds the data (b_j +- b_(n-1-j)) and takes two half-size
+        # products instead of one full one: half the operations, the same basis to round-off.
+        h = width.size // 2
+        s11, s12_reflected = S[:h, :h], S[:h, h:][:, ::-1]
+        halves = []
+        for sign in (1.0, -1.0):
+            half = s11 + sign * s12_reflected
+            halves.append(np.linalg.eigh(0.5 * (half + half.T)))
+        (lam_even, x_even), (lam_odd, x_odd) = halves
+        root2 = np.sqrt(2.0)
+        Q = np.empty_like(S)  # modes: the even ones, then the odd ones
+        Q[:h, :h], Q[h:, :h] = x_even / root2, x_even[::-1] / root2
+        Q[:h, h:], Q[h:, h:] = x_odd / root2, -x_odd[::-1] / root2
+        w = w_half[:h]
+        fold = tuple(np.ascontiguousarray(m) for m in (x_even.T * w[None, :] / root2, x_odd.T * w[None, :] / root2,
+                                                         x_even / (root2 * w[:, None]), x_odd / (root2 * w[:, None])))
+        return cls(np.concatenate((lam_even, lam_odd)), forward_matrix=np.ascontiguousarray(Q.T * w_half[None, :]),
+                   backward_matrix=np.ascontiguousarray(Q / w_half[:, None]),
+                   fold=fold)  # type: ignore[arg-type]
 
     @property
     def F(self) -> np.ndarray:
@@ -146,6 +170,8 @@ class _Diagonalisation1D:
         if self.transform is not None:
             fwd, _, kind = self.transform
             return fwd(a, type=kind, axis=axis, norm="ortho", workers=1)
+        if self.fold is not None:
+            return _fold_forward(self.fold[0], self.fold[1], a, axis)
         return _apply(self.F, a, axis)
 
     def forward_sparse(self, a: np.ndarray, axis: int) -> np.ndarray:
@@ -177,6 +203,8 @@ class _Diagonalisation1D:
         if self.transform is not None:
             _, bwd, kind = self.transform
             return bwd(a, type=kind, axis=axis, norm="ortho", workers=1)
+        if self.fold is not None:
+            return _fold_backward(self.fold[2], self.fold[3], a, axis)
         return _apply(self.B, a, axis)
 
     def backward_part(self, a: np.ndarray, axis: int, part: slice) -> np.ndarray:
@@ -193,6 +221,66 @@ def _apply(M: np.ndarray, a: np.ndarray, axis: int) -> np.ndarray:
     if axis == -2:
         return M @ a
     return a @ M.T
+
+
+def _mirror_symmetric(width: np.ndarray, sides: tuple[Side, Side]) -> bool:
+    """An even number of cells whose widths read the same from either end, with the same
+    non-periodic condition on both sides: the 1-D operator commutes with the reflection."""
+    return (width.size % 2 == 0 and width.size >= 2 and sides[0] == sides[1] != "periodic"
+            and bool(np.allclose(width, width[::-1], rtol=1e-12, atol=0.0)))
+
+
+def _fold_forward(Fe: np.ndarray, Fo: np.ndarray, a: np.ndarray, axis: int) -> np.ndarray:
+    """The forward basis of a mirror-symmetric direction (modes: even, then odd) along
+    ``axis`` of ``a``: ``Fe`` on ``a_j + a_(n-1-j)``, ``Fo`` on ``a_j - a_(n-1-j)``, ``j < n/2``."""
+    h = Fe.shape[0]
+    if axis == -2:
+        top, bottom = a[..., :h, :], a[..., ::-1, :][..., :h, :]
+        return np.concatenate((Fe @ (top + bottom), Fo @ (top - bottom)), axis=-2)
+    if a.ndim == 2:  # one field (every step): the fold in one compiled pass
+        total, difference = _fold_lines(a)
+        return np.concatenate((total @ Fe.T, difference @ Fo.T), axis=1)
+    top, bottom = a[..., :h], a[..., ::-1][..., :h]
+    return np.concatenate(((top + bottom) @ Fe.T, (top - bottom) @ Fo.T), axis=-1)
+
+
+def _fold_backward(Be: np.ndarray, Bo: np.ndarray, a: np.ndarray, axis: int) -> np.ndarray:
+    """The inverse of :func:`_fold_forward`: the even part plus the odd one on the first
+    half, their difference mirrored on the second."""
+    h = Be.shape[0]
+    if axis == -2:
+        even, odd = Be @ a[..., :h, :], Bo @ a[..., h:, :]
+        return np.concatenate((even + odd, (even - odd)[..., ::-1, :]), axis=-2)
+    even, odd = a[..., :h] @ Be.T, a[..., h:] @ Bo.T
+    if a.ndim == 2:
+        return _unfold_lines(even, odd)
+    return np.concatenate((even + odd, (even - odd)[..., ::-1]), axis=-1)
+
+
+@numba.njit(cache=True)
+def _fold_lines(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+    """``(a_j + a_(n-1-j), a_j - a_(n-1-j))`` for ``j < n/2`` along axis 1 of the 2-D ``a``."""
+    m, n = a.shape
+    h = n // 2
+    total, difference = np.empty((m, h)), np.empty((m, h))
+    for i in range(m):
+        for j in range(h):
+            x, y = a[i, j], a[i, n - 1 - j]
+            total[i, j], difference[i, j] = x + y, x - y
+    return total, difference
+
+
+@numba.njit(cache=True)
+def _unfold_lines(even: np.ndarray, odd: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """Inverse of :func:`_fold_lines` up to the factor 2: ``even + odd`` on the first half
+    of axis 1, ``even - odd`` mirrored on the second."""
+    m, h = even.shape
+    out = np.empty((m, 2 * h))
+    for i in range(m):
+        for j in range(h):
+            x, y = even[i, j], odd[i, j]
+            out[i, j], out[i, 2 * h - 1 - j] = x + y, x - y
+    return out
 
 
 @numba.njit(cache=True)
