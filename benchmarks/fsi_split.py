@@ -2,6 +2,8 @@
 
     python benchmarks/fsi_split.py                      # the sinusoids below, three ways (~3 min on 2 cores)
     python benchmarks/fsi_split.py --grid-a DIR --grid-b DIR   # also: compare two baseline grid folders
+    python benchmarks/fsi_split.py --violent --ways whole,fractional,half_dt,quarter_dt \
+        --policy-run '' --out fsi_split_quarter_dt.json   # is dt / 2 converged? (~5 min on 2 cores)
 
 Each sinusoid of ``CASES`` runs as a whole FinRay-v0 episode (``aptrl.baselines.sinusoid.run_case``)
 with ``FinRayConfig.substep_split = "whole"`` (the default), ``"fractional"`` (the option)
@@ -13,12 +15,17 @@ bound (epsilon0 >= 0.0042 at phases 135-315 deg) and the best-thrust one of the 
 ``--policy-run``: the same three ways for a learned policy, the last test episode from rest
 of a run folder (default ``docs/results/p13-thrust-s0``), with its sub-steps.
 
+``--ways``: which of ``WAYS`` to run (``half_dt`` always: the distances are measured from it);
+``quarter_dt`` (dt / 4, 200 steps per control step) checks the reference itself, and then
+every way's distance from it is given too. ``--violent``: only the sinusoids with epsilon0 >=
+0.0062, where the splits differ most.
+
 ``--grid-a/--grid-b``: per case of two ``aptrl baseline`` folders (e.g. the committed grid
 and one rerun with ``--env-kwargs '{"solver": {"substep_split": "fractional"}}'``), the change
 of sum C_T (also relative to the case's sum C_P, the force scale) and of sum C_P, for the
 cases that differ by more than 1e-5.
 
-Writes ``benchmarks/results/fsi_split.json``.
+Writes ``benchmarks/results/fsi_split.json`` (``--out`` another name).
 """
 
 from __future__ import annotations
@@ -44,7 +51,11 @@ WAYS = {
     "whole": {"solver": {"substep_split": "whole"}},
     "fractional": {"solver": {"substep_split": "fractional"}},
     "half_dt": {"steps_per_control": 100, "action_scale": 1.57e-5, "solver": {"dt": 2.5e-4, "substep_split": "whole"}},
+    "quarter_dt": {"steps_per_control": 200, "action_scale": 7.85e-6,
+                   "solver": {"dt": 1.25e-4, "substep_split": "whole"}},
 }
+DEFAULT_WAYS = "whole,fractional,half_dt"
+VIOLENT = 0.0062  # epsilon0 from which the splits differ most (docs/fsi.md)
 
 
 def policy(job: tuple[str, str]) -> dict:
@@ -115,40 +126,56 @@ def main() -> None:
     parser.add_argument("--grid-a", default="", help="a baseline folder (e.g. docs/results/baseline-finray)")
     parser.add_argument("--grid-b", default="", help="another baseline folder to compare with it")
     parser.add_argument("--policy-run", default=str(REPO / "docs" / "results" / "p13-thrust-s0"),
-                        help="a FinRay-v0 run folder whose last test episode from rest is replayed three ways")
+                        help="a FinRay-v0 run folder whose last test episode from rest is replayed "
+                             "the same ways ('' skips it)")
+    parser.add_argument("--ways", default=DEFAULT_WAYS, help=f"comma-separated, of {', '.join(WAYS)}")
+    parser.add_argument("--violent", action="store_true", help=f"only the sinusoids with epsilon0 >= {VIOLENT}")
+    parser.add_argument("--out", default="fsi_split.json", help="file name under benchmarks/results")
     args = parser.parse_args()
-    jobs = [(case, way) for case in CASES for way in WAYS]
+    ways = [w.strip() for w in args.ways.split(",") if w.strip()]
+    unknown = [w for w in ways if w not in WAYS]
+    if unknown:
+        parser.error(f"--ways: unknown {unknown}; choose from {list(WAYS)}")
+    if "half_dt" not in ways:
+        ways.append("half_dt")  # the reference of every distance below
+    cases_run = [c for c in CASES if c[0] >= VIOLENT] if args.violent else CASES
+    jobs = [(case, way) for case in cases_run for way in ways]
     with ProcessPoolExecutor(args.workers) as pool:
-        policy_runs = pool.map(policy, [(args.policy_run, way) for way in WAYS])
+        policy_runs = pool.map(policy, [(args.policy_run, way) for way in ways]) if args.policy_run else []
         runs = list(pool.map(one, jobs))
         learned = {r["way"]: r for r in policy_runs}
     cases = []
-    for case in CASES:
+    for case in cases_run:
         by = {r["way"]: r for r in runs if (r["epsilon0"], r["phi_deg"]) == case}
-        ref = by["half_dt"]
         row = {"epsilon0": case[0], "phi_deg": case[1]}
         for way, r in by.items():
             row[way] = {"total_thrust": r["total_thrust"], "total_power": r["total_power"], "failed": r["failed"]}
-            if way != "half_dt":
-                row[way]["thrust_from_half_dt"] = r["total_thrust"] - ref["total_thrust"]
-                row[way]["power_from_half_dt"] = (r["total_power"] - ref["total_power"]) / ref["total_power"]
+            for name in ("half_dt", "quarter_dt"):
+                if name in by and way != name:
+                    base = by[name]
+                    row[way][f"thrust_from_{name}"] = r["total_thrust"] - base["total_thrust"]
+                    row[way][f"power_from_{name}"] = (r["total_power"] - base["total_power"]) / base["total_power"]
         cases.append(row)
         print(json.dumps(row), flush=True)
     result: dict = {"meta": {"cpu": cpu_summary(), "command": "python benchmarks/fsi_split.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v and k.startswith("grid")),
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+        if v and (k.startswith("grid") or (k == "out" and v != "fsi_split.json")
+                  or (k == "ways" and v != DEFAULT_WAYS)))
+        + (" --violent" if args.violent else "") + (" --policy-run ''" if not args.policy_run else ""),
         "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
                                      capture_output=True, text=True).stdout.strip()},
         "learned_policy": learned, "cases": cases}
-    for way in ("whole", "fractional"):
-        d = [abs(c[way]["thrust_from_half_dt"]) for c in cases]
-        p = [abs(c[way]["power_from_half_dt"]) for c in cases]
-        result[f"{way}_mean_abs_thrust_from_half_dt"] = sum(d) / len(d)
-        result[f"{way}_mean_abs_power_from_half_dt"] = sum(p) / len(p)
+    for name in ("half_dt", "quarter_dt"):
+        for way in (w for w in ways if w != name and name in ways):
+            d = [abs(c[way][f"thrust_from_{name}"]) for c in cases]
+            p = [abs(c[way][f"power_from_{name}"]) for c in cases]
+            result[f"{way}_mean_abs_thrust_from_{name}"] = sum(d) / len(d)
+            result[f"{way}_mean_abs_power_from_{name}"] = sum(p) / len(p)
     if args.grid_a and args.grid_b:
         result["grids"] = compare_grids(Path(args.grid_a), Path(args.grid_b))
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "fsi_split.json").write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps({k: v for k, v in result.items() if k.endswith("half_dt")}, indent=1))
+    (RESULTS / args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in result.items() if k.endswith("_dt")}, indent=1))
 
 
 if __name__ == "__main__":
