@@ -21,7 +21,11 @@ is the exact solution (the fast diagonalisation method, Lynch, Rice & Thomas
 * otherwise (stretched spacing, periodic): dense eigenvectors of the symmetric
   ``W^-1/2 K W^-1/2`` (``numpy.linalg.eigh``), applied as one matrix product
   per direction - O(n^2) per line, but BLAS-fast at the sizes used here and
-  insensitive to prime factors such as the paper's 97.
+  insensitive to prime factors such as the paper's 97. Where the cells and sides
+  of a direction are mirror-symmetric (the fin ray's cross-stream direction), the
+  operator commutes with the reflection, its eigenvectors are even or odd, and a
+  product is two half-size ones on the folded data ``b_j +- b_(n-1-j)``: half the
+  operations (the even modes first, then the odd ones).
 
 Diagonalising one direction is enough: in the eigenbasis of ``A_s`` (the
 *spectral* direction) the 2-D problem splits into one tridiagonal system per
