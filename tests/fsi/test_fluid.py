@@ -167,3 +167,22 @@ def test_a_step_outside_the_envelope_is_refused_with_the_limit_and_value():
     FluidSolver(grid, nu * dt / (2 * h), dt, CHANNEL)  # inside: accepted
     with pytest.raises(ValueError, match="dt must be finite and > 0"):
         FluidSolver(grid, nu, 0.0, CHANNEL)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_cfl_is_nan_for_a_non_finite_face_anywhere(bad):
+    """The CFL number carries the blow-up check (one compiled pass): any non-finite physical
+    face, the last ones included, makes it NaN; a finite flow gives the plain rate."""
+    from aptrl.solvers.fsi.fluid import G, _courant_rate
+
+    fluid = _random_channel_fluid(grid_name="stretched")
+    s = fluid.state
+    assert fluid.cfl() == fluid.dt * _courant_rate(s.u, s.v, fluid._inv_dx, fluid._inv_dy)
+    nx, ny = fluid.grid.shape
+    for array, index in ((s.u, (G + 3, G + 5)), (s.u, (G + nx, G + ny - 1)), (s.v, (G + 2, G + ny)),
+                         (s.v, (G, G))):
+        kept = array[index]
+        array[index] = bad
+        assert np.isnan(fluid.cfl()), index
+        array[index] = kept
+    assert np.isfinite(fluid.cfl())

@@ -287,26 +287,27 @@ def _courant_rate(u, v, inv_dx, inv_dy):
     return rate
 
 
-@numba.njit(cache=True, fastmath={"contract", "reassoc"})  # not nnan/ninf: the sum must see them
-def _courant_rate_or_nan(u, v, inv_dx, inv_dy):  # pragma: no cover
-    """:func:`_courant_rate`, or NaN if any physical face of ``u``, ``v`` is not finite (a
-    NaN, or an overflow to inf): the blow-up check and the CFL number in one pass."""
-    nx, ny = inv_dx.size, inv_dy.size
-    rate = 0.0
+@numba.njit(cache=True, fastmath={"contract", "reassoc"})  # not nnan/ninf: a NaN or inf must survive
+def _face_sum(u, v, nx, ny):  # pragma: no cover
+    """The sum over the physical faces of ghosted ``u``, ``v``: not finite iff one of them is
+    not (or the sum overflows, which a blown-up flow also is)."""
     total = 0.0
-    for i in range(nx):
+    for i in range(nx + 1):
         for j in range(ny):
-            a = max(abs(u[i + G, j + G]), abs(u[i + G + 1, j + G])) * inv_dx[i]
-            b = max(abs(v[i + G, j + G]), abs(v[i + G, j + G + 1])) * inv_dy[j]
-            rate = max(rate, a + b)
-            total += u[i + G, j + G] + v[i + G, j + G]
-    for j in range(ny):
-        total += u[nx + G, j + G]
+            total += u[i + G, j + G]
     for i in range(nx):
-        total += v[i + G, ny + G]
-    if not np.isfinite(total):
+        for j in range(ny + 1):
+            total += v[i + G, j + G]
+    return total
+
+
+@numba.njit(cache=True)
+def _courant_rate_or_nan(u, v, inv_dx, inv_dy):  # pragma: no cover
+    """:func:`_courant_rate`, or NaN if any physical face of ``u``, ``v`` is not finite: the
+    blow-up check and the CFL number in one compiled call (no numpy reductions)."""
+    if not np.isfinite(_face_sum(u, v, inv_dx.size, inv_dy.size)):
         return np.nan
-    return rate
+    return _courant_rate(u, v, inv_dx, inv_dy)
 
 
 @numba.njit(cache=True)
