@@ -97,7 +97,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from .fluid import FluidSolver, G, _courant_rate, _divergence
+from .fluid import FluidSolver, G, _courant_rate_or_nan, _divergence
 from .grid import Grid
 
 
@@ -719,9 +719,9 @@ class StrongCoupling:
         than the kernel resolves, and a poor preconditioner."""
         fluid = self.fluid
         reference = float(np.max(np.abs(fluid.bc.velocity)))
-        cfl = dt * _courant_rate(u_star, v_star, fluid.inv_dx, fluid.inv_dy)
-        if not np.isfinite(np.sum(u_star) + np.sum(v_star)):
-            cfl = float("inf")
+        cfl = dt * _courant_rate_or_nan(u_star, v_star, fluid.inv_dx, fluid.inv_dy)
+        if not np.isfinite(cfl):
+            cfl = float("inf")  # a non-finite predicted flow
         if reference <= 0:
             reference = cfl / dt * min(fluid.grid.core_spacing) if np.isfinite(cfl) else float("nan")
         limit = fluid.stable_cfl(dt)
