@@ -128,33 +128,13 @@ class _Diagonalisation1D:
         w_half = np.sqrt(width)
         S = (A.toarray() * w_half[:, None]) / w_half[None, :]
         S = 0.5 * (S + S.T)
-        if not _mirror_symmetric(width, sides):
+        fold = None
+        if _mirror_symmetric(width, sides):
+            lam, Q, fold = _mirrored_eigenbasis(S, w_half)
+        else:
             lam, Q = np.linalg.eigh(S)
-            forward = np.ascontiguousarray(Q.T * w_half[None, :])
-            backward = np.ascontiguousarray(Q / w_half[:, None])
-            return cls(lam, forward_matrix=forward, backward_matrix=backward)
-        # Mirror-symmetric cells and sides (the fin ray's cross-stream direction): the
-        # operator commutes with the reflection J, so its eigenvectors are even, [x; J x] / sqrt 2,
-        # or odd, [x; -J x] / sqrt 2, with x an eigenvector of the half-size S_11 +- S_12 J.
-        # Applying the basis then folds the data (b_j +- b_(n-1-j)) and takes two half-size
-        # products instead of one full one: half the operations, the same basis to round-off.
-        h = width.size // 2
-        s11, s12_reflected = S[:h, :h], S[:h, h:][:, ::-1]
-        halves = []
-        for sign in (1.0, -1.0):
-            half = s11 + sign * s12_reflected
-            halves.append(np.linalg.eigh(0.5 * (half + half.T)))
-        (lam_even, x_even), (lam_odd, x_odd) = halves
-        root2 = np.sqrt(2.0)
-        Q = np.empty_like(S)  # modes: the even ones, then the odd ones
-        Q[:h, :h], Q[h:, :h] = x_even / root2, x_even[::-1] / root2
-        Q[:h, h:], Q[h:, h:] = x_odd / root2, -x_odd[::-1] / root2
-        w = w_half[:h]
-        fold = tuple(np.ascontiguousarray(m) for m in (x_even.T * w[None, :] / root2, x_odd.T * w[None, :] / root2,
-                                                         x_even / (root2 * w[:, None]), x_odd / (root2 * w[:, None])))
-        return cls(np.concatenate((lam_even, lam_odd)), forward_matrix=np.ascontiguousarray(Q.T * w_half[None, :]),
-                   backward_matrix=np.ascontiguousarray(Q / w_half[:, None]),
-                   fold=fold)  # type: ignore[arg-type]
+        return cls(lam, forward_matrix=np.ascontiguousarray(Q.T * w_half[None, :]),
+                   backward_matrix=np.ascontiguousarray(Q / w_half[:, None]), fold=fold)
 
     @property
     def F(self) -> np.ndarray:
@@ -232,6 +212,35 @@ def _mirror_symmetric(width: np.ndarray, sides: tuple[Side, Side]) -> bool:
     non-periodic condition on both sides: the 1-D operator commutes with the reflection."""
     return (width.size % 2 == 0 and width.size >= 2 and sides[0] == sides[1] != "periodic"
             and bool(np.allclose(width, width[::-1], rtol=1e-12, atol=0.0)))
+
+
+def _mirrored_eigenbasis(S: np.ndarray, w_half: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Eigenvalues, eigenvectors ``Q`` and the fold ``(Fe, Fo, Be, Bo)`` of the symmetrised
+    1-D operator ``S`` of a mirror-symmetric direction (:func:`_mirror_symmetric`; the fin
+    ray's cross-stream direction).
+
+    ``S`` commutes with the reflection J, so its eigenvectors are even, [x; J x] / sqrt 2, or
+    odd, [x; -J x] / sqrt 2, with x an eigenvector of the half-size S_11 +- S_12 J. Applying
+    the basis then folds the data (b_j +- b_(n-1-j)) and takes two half-size products
+    instead of one full one: half the operations, the same basis to round-off. The modes are
+    the even ones, then the odd ones.
+    """
+    h = S.shape[0] // 2
+    s11, s12_reflected = S[:h, :h], S[:h, h:][:, ::-1]
+    halves = []
+    for sign in (1.0, -1.0):
+        half = s11 + sign * s12_reflected
+        halves.append(np.linalg.eigh(0.5 * (half + half.T)))
+    (lam_even, x_even), (lam_odd, x_odd) = halves
+    root2 = np.sqrt(2.0)
+    Q = np.empty_like(S)
+    Q[:h, :h], Q[h:, :h] = x_even / root2, x_even[::-1] / root2
+    Q[:h, h:], Q[h:, h:] = x_odd / root2, -x_odd[::-1] / root2
+    w = w_half[:h]
+    fold = (np.ascontiguousarray(x_even.T * w[None, :] / root2), np.ascontiguousarray(x_odd.T * w[None, :] / root2),
+            np.ascontiguousarray(x_even / (root2 * w[:, None])), np.ascontiguousarray(x_odd / (root2 * w[:, None])))
+    return np.concatenate((lam_even, lam_odd)), Q, fold
 
 
 def _fold_forward(Fe: np.ndarray, Fo: np.ndarray, a: np.ndarray, axis: int) -> np.ndarray:
