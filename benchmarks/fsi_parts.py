@@ -31,18 +31,17 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
-import subprocess  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from aptrl.machine import cpu_summary  # noqa: E402
+from aptrl.provenance import git_commit  # noqa: E402
 from aptrl.solvers.fsi import fluid  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
-REPO = Path(__file__).resolve().parent.parent
 EPSILON0, PHASE = 0.003, 1.5 * np.pi  # the best-thrust sinusoid of fsi_step.CASES (270 deg)
 
 
@@ -111,8 +110,7 @@ def main() -> None:
     thrust = [s[0].step(offset(s[1] + 1, dt)).thrust for s in sides.values()]
     result = {
         "meta": {"cpu": cpu_summary(), "command": "python benchmarks/fsi_parts.py", "load_average": os.getloadavg(),
-                 "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
-                                              capture_output=True, text=True).stdout.strip(),
+                 "git_commit": git_commit(),
                  "blocks": args.blocks, "block_steps": args.block},
         "fold": {
             "folded_ms_per_step_median": 1e3 * float(np.median(f)),

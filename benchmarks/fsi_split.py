@@ -37,11 +37,13 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import subprocess  # noqa: E402
+import shlex  # noqa: E402
+import sys  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from aptrl.machine import cpu_summary  # noqa: E402
+from aptrl.provenance import git_commit  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 REPO = Path(__file__).resolve().parent.parent
@@ -157,14 +159,9 @@ def main() -> None:
                     row[way][f"power_from_{name}"] = (r["total_power"] - base["total_power"]) / base["total_power"]
         cases.append(row)
         print(json.dumps(row), flush=True)
-    result: dict = {"meta": {"cpu": cpu_summary(), "command": "python benchmarks/fsi_split.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-        if v and (k.startswith("grid") or (k == "out" and v != "fsi_split.json")
-                  or (k == "ways" and v != DEFAULT_WAYS)))
-        + (" --violent" if args.violent else "") + (" --policy-run ''" if not args.policy_run else ""),
-        "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
-                                     capture_output=True, text=True).stdout.strip()},
-        "learned_policy": learned, "cases": cases}
+    result: dict = {"meta": {"cpu": cpu_summary(), "git_commit": git_commit(),
+                             "command": shlex.join(["python", "benchmarks/fsi_split.py", *sys.argv[1:]])},
+                    "learned_policy": learned, "cases": cases}
     for name in ("half_dt", "quarter_dt"):
         for way in (w for w in ways if w != name and name in ways):
             d = [abs(c[way][f"thrust_from_{name}"]) for c in cases]
