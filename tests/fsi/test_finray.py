@@ -20,6 +20,11 @@ from aptrl.solvers.fsi.finray import (
     BilaminarRay,
     BilaminarRayParams,
     StructureDivergedError,
+    _lu_factor,
+    _lu_solve,
+    _lu_solve_many,
+    _residual,
+    _residual_and_tangent,
 )
 from aptrl.solvers.fsi.kinematics import PitchPlunge, RootState
 
@@ -381,6 +386,28 @@ def test_mobility_matches_finite_differences_of_step(about_load: bool) -> None:
     assert np.all(coupling[:2] == 0.0) and np.all(coupling[:, :2] == 0.0)  # the root is prescribed
     # Light ray: a realistic fluid load moves it by much more than the free motion changes.
     assert np.max(np.abs(coupling)) > 0.0
+
+
+def test_structure_kernels_agree_with_each_other_and_with_numpy() -> None:
+    """The chord iteration's residual-only kernel is the full kernel's residual bit for bit;
+    the small dense LU and its solves agree with numpy's on the step's own tangent."""
+    ray, motion, dt = _driven_ray()
+    rng = np.random.default_rng(4)
+    n = ray.n_elements
+    theta, omega, acc = ray.angles + 1e-3 * rng.normal(size=n), ray.angular_velocities, ray._acc
+    load = rng.normal(0, 0.1, (n + 1, 2))
+    root = motion.root_state(41 * dt)
+    args = (ray.element_length, ray._mass, load, np.asarray(root.acceleration), ray._c_bend, ray._c_clamp,
+            ray._shear_h, ray._d, root.angle, 0.001 * ray.params.length)
+    residual, tangent, _ = _residual_and_tangent(theta, omega, acc, 1e2, 1e5, *args)
+    assert np.array_equal(_residual(theta, omega, acc, *args), residual)
+    lu = tangent.copy()
+    piv = _lu_factor(lu)
+    scale = np.max(np.abs(tangent))
+    assert np.allclose(tangent @ _lu_solve(lu, piv, residual), residual, rtol=0, atol=1e-12 * scale)
+    inverse = np.eye(n)
+    _lu_solve_many(lu, piv, inverse)
+    assert np.allclose(inverse, np.linalg.inv(tangent), rtol=1e-9, atol=1e-12 * np.max(np.abs(inverse)))
 
 
 def test_get_state_set_state_round_trip_is_bit_identical() -> None:

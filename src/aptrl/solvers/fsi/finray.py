@@ -287,16 +287,10 @@ class RayState:
 # ---------------------------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
-def _residual_and_tangent(
-    theta, omega, acc, c_v, c_a, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta, offset
-):
-    """Residual R (n,), tangent dR/dtheta (n, n) and root force (2,) at one iterate.
-
-    ``omega`` and ``acc`` are the angular velocities and accelerations belonging to
-    ``theta`` through the integrator (d omega / d theta = c_v, d acc / d theta = c_a);
-    c_v = c_a = 0 and zero masses give the static problem.
-    """
+@njit(cache=True, error_model="numpy", inline="always")
+def _inertia_sums(theta, omega, acc, h, mass, force, root_acc):
+    """cos, sin of the element angles; the suffix sums P_j (inertia minus load) and S_j (mass)
+    beyond each element; the root force (2,)."""
     n = theta.size
     ex, ey = np.cos(theta), np.sin(theta)
     # Node accelerations x_i'' by the cumulative sum over the elements before node i.
@@ -321,8 +315,48 @@ def _residual_and_tangent(
     root_force = np.empty(2)
     root_force[0] = qx + mass[0] * ax[0] - force[0, 0]
     root_force[1] = qy + mass[0] * ay[0] - force[0, 1]
+    return ex, ey, px, py, s_mass, root_force
 
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _residual_from_sums(theta, ex, ey, px, py, h, c_bend, c_clamp, shear_h, d, beta, offset):
+    """R (n,): inertia minus load through the suffix sums, shear of the core, bending of the
+    two hemitrichs and the clamp at s = 0."""
+    n = theta.size
     residual = np.empty(n)
+    for j in range(n):
+        residual[j] = h * (-ey[j] * px[j] + ex[j] * py[j])
+    for j in range(n):
+        residual[j] += shear_h * d * (offset + d * (theta[j] - beta))
+    residual[0] += c_clamp * (theta[0] - beta)
+    for j in range(n - 1):
+        kappa = c_bend * (theta[j + 1] - theta[j])
+        residual[j] -= kappa
+        residual[j + 1] += kappa
+    return residual
+
+
+@njit(cache=True, error_model="numpy")
+def _residual(theta, omega, acc, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta, offset):
+    """The residual R (n,) of :func:`_residual_and_tangent` alone (a chord iteration's), the
+    same operations."""
+    ex, ey, px, py, _, _ = _inertia_sums(theta, omega, acc, h, mass, force, root_acc)
+    return _residual_from_sums(theta, ex, ey, px, py, h, c_bend, c_clamp, shear_h, d, beta, offset)
+
+
+@njit(cache=True, error_model="numpy")
+def _residual_and_tangent(
+    theta, omega, acc, c_v, c_a, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta, offset
+):
+    """Residual R (n,), tangent dR/dtheta (n, n) and root force (2,) at one iterate.
+
+    ``omega`` and ``acc`` are the angular velocities and accelerations belonging to
+    ``theta`` through the integrator (d omega / d theta = c_v, d acc / d theta = c_a);
+    c_v = c_a = 0 and zero masses give the static problem.
+    """
+    n = theta.size
+    ex, ey, px, py, s_mass, root_force = _inertia_sums(theta, omega, acc, h, mass, force, root_acc)
+    residual = _residual_from_sums(theta, ex, ey, px, py, h, c_bend, c_clamp, shear_h, d, beta, offset)
     tangent = np.empty((n, n))
     # g_k = d(x_i'')/d(theta_k) / h for every node i beyond element k.
     gx = np.empty(n)
@@ -334,21 +368,19 @@ def _residual_and_tangent(
         gy[k] = c_a * ex[k] + a1 * ey[k] - w2 * ex[k]
     h2 = h * h
     for j in range(n):
-        residual[j] = h * (-ey[j] * px[j] + ex[j] * py[j])
-        for k in range(n):
-            m = j if j > k else k
-            tangent[j, k] = h2 * s_mass[m] * (-ey[j] * gx[k] + ex[j] * gy[k])
-        tangent[j, j] -= h * (ex[j] * px[j] + ey[j] * py[j])
+        # S_max(j, k): S_j left of the diagonal, S_k from it on (two loops, no branch)
+        row = tangent[j]
+        a, b, s_j = -ey[j], ex[j], h2 * s_mass[j]
+        for k in range(j):
+            row[k] = s_j * (a * gx[k] + b * gy[k])
+        for k in range(j, n):
+            row[k] = h2 * s_mass[k] * (a * gx[k] + b * gy[k])
+        row[j] -= h * (ex[j] * px[j] + ey[j] * py[j])
     # Elastic part: shear of the core and bending of the two hemitrichs (clamp at s = 0).
     for j in range(n):
-        residual[j] += shear_h * d * (offset + d * (theta[j] - beta))
         tangent[j, j] += shear_h * d * d
-    residual[0] += c_clamp * (theta[0] - beta)
     tangent[0, 0] += c_clamp
     for j in range(n - 1):
-        kappa = c_bend * (theta[j + 1] - theta[j])
-        residual[j] -= kappa
-        residual[j + 1] += kappa
         tangent[j, j] += c_bend
         tangent[j + 1, j + 1] += c_bend
         tangent[j, j + 1] -= c_bend
@@ -366,6 +398,9 @@ def _lu_factor(a):
     """
     n = a.shape[0]
     piv = np.empty(n, dtype=np.int64)
+    # the pivot row's tail copied into scratch (allocated once): the compiler then sees no
+    # aliasing between it and the rows it updates, and vectorises
+    pivot_row = np.empty(n)
     for k in range(n):
         p = k
         big = abs(a[k, k])
@@ -377,14 +412,14 @@ def _lu_factor(a):
             for c in range(n):
                 a[k, c], a[p, c] = a[p, c], a[k, c]
         inv = 1.0 / a[k, k]
-        # A copy of the pivot row, so the compiler sees no aliasing and vectorises.
-        pivot_row = a[k, k + 1 :].copy()
+        width = n - k - 1
+        for c in range(width):
+            pivot_row[c] = a[k, k + 1 + c]
         for i in range(k + 1, n):
             f = a[i, k] * inv
             a[i, k] = f
-            row = a[i, k + 1 :]
-            for c in range(pivot_row.size):
-                row[c] -= f * pivot_row[c]
+            for c in range(width):
+                a[i, k + 1 + c] -= f * pivot_row[c]
     return piv
 
 
@@ -412,32 +447,36 @@ def _lu_solve(lu, piv, b):
 
 @njit(cache=True, error_model="numpy")
 def _lu_solve_many(lu, piv, b):
-    """Solve A X = B in place for B of shape (n, m): row operations vectorise over m."""
+    """Solve A X = B in place for B of shape (n, m): row operations vectorise over m (each row
+    is accumulated in scratch, which aliases none of the rows it subtracts)."""
     n, m = b.shape
     for k in range(n):
         p = piv[k]
         if p != k:
             for c in range(m):
                 b[k, c], b[p, c] = b[p, c], b[k, c]
+    row = np.empty(m)
     for i in range(1, n):
-        row = b[i]
+        for c in range(m):
+            row[c] = b[i, c]
         for j in range(i):
             f = lu[i, j]
             if f != 0.0:
-                source = b[j]
                 for c in range(m):
-                    row[c] -= f * source[c]
+                    row[c] -= f * b[j, c]
+        for c in range(m):
+            b[i, c] = row[c]
     for i in range(n - 1, -1, -1):
-        row = b[i]
+        for c in range(m):
+            row[c] = b[i, c]
         for j in range(i + 1, n):
             f = lu[i, j]
             if f != 0.0:
-                source = b[j]
                 for c in range(m):
-                    row[c] -= f * source[c]
+                    row[c] -= f * b[j, c]
         inv = 1.0 / lu[i, i]
         for c in range(m):
-            row[c] *= inv
+            b[i, c] = row[c] * inv
 
 
 @njit(cache=True, error_model="numpy")
@@ -506,9 +545,8 @@ def _newton_chord(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc, c
     norm = np.inf
     for it in range(max_iter):
         theta = theta_n + increment
-        residual, _, _ = _residual_and_tangent(theta, omega_0 + c_v * increment, acc_0 + c_a * increment,
-                                               c_v, c_a, h, mass, force, root_acc, c_bend, c_clamp,
-                                               shear_h, d, beta, offset)
+        residual = _residual(theta, omega_0 + c_v * increment, acc_0 + c_a * increment, h, mass, force,
+                             root_acc, c_bend, c_clamp, shear_h, d, beta, offset)
         correction = _lu_solve(lu, piv, residual)
         increment -= correction
         norm = np.max(np.abs(correction))
