@@ -410,6 +410,40 @@ def test_structure_kernels_agree_with_each_other_and_with_numpy() -> None:
     assert np.allclose(inverse, np.linalg.inv(tangent), rtol=1e-9, atol=1e-12 * np.max(np.abs(inverse)))
 
 
+def test_rewind_keeps_the_linearisation_as_the_next_steps_start(monkeypatch) -> None:
+    """A coupled step repeated under a corrected load (the simulation's second pass): after
+    mobility(), step() and rewind(), the repeated step starts from the linearisation's guess
+    with its factorised tangent (a chord iteration), and lands where a step from the restored
+    state does, to the Newton tolerance."""
+    from aptrl.solvers.fsi import finray
+
+    ray, motion, dt = _driven_ray()
+    n = ray.n_elements
+    root, epsilon = motion.root_state(41 * dt), 0.0019
+    rng = np.random.default_rng(5)
+    load_ref = rng.normal(0, 1.0, (n + 1, 2))
+    start = ray.get_state()
+    ray.mobility(dt, root, epsilon, load_ref=load_ref)
+    ray.step(dt, root, epsilon, load_ref)
+    calls: list[tuple[bool, bool]] = []
+    solve = finray._alpha_step
+
+    def spy(*args):
+        calls.append((bool(args[14]), bool(args[16])))  # (predictor start, chord)
+        return solve(*args)
+
+    monkeypatch.setattr(finray, "_alpha_step", spy)
+    corrected = load_ref + rng.normal(0, 0.1, (n + 1, 2))
+    ray.rewind(start)
+    ray.step(dt, root, epsilon, corrected)
+    assert calls == [(False, True)]
+    rewound = ray.angles.copy()
+    ray.set_state(start)  # a plain restore forgets the linearisation: predictor, full Newton
+    ray.step(dt, root, epsilon, corrected)
+    assert calls[1:] == [(True, False)]
+    assert np.max(np.abs(ray.angles - rewound)) < 10 * ray.newton_tol
+
+
 def test_get_state_set_state_round_trip_is_bit_identical() -> None:
     ray, motion, dt = _driven_ray()
     n = ray.n_elements

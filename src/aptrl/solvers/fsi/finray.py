@@ -773,6 +773,8 @@ class BilaminarRay:
         # Start as the straight ray at rest on a fixed root, so a new instance is usable at once.
         #: (dt, root, offset, step_count, angles, d angles / d load, load) of the last mobility()
         self._linearisation: tuple | None = None
+        #: the last mobility()'s linearisation, kept past the step it was made for (rewind)
+        self._last_mobility: tuple | None = None
         self._no_lu, self._no_piv = np.zeros((1, 1)), np.zeros(1, dtype=np.int64)  # "no factors" for _alpha_step
         self.reset(RootState.at_rest())
 
@@ -838,9 +840,9 @@ class BilaminarRay:
         """:meth:`set_state` back to the state of the last :meth:`mobility` call, keeping that
         linearisation as the starting guess of the next :meth:`step` (which otherwise starts
         from the predictor): a coupled step that is repeated under a corrected load."""
-        lin = self._linearisation
+        lin = self._last_mobility  # step() has cleared self._linearisation (_store)
         self.set_state(state)
-        if lin is not None and lin[3] == self.step_count:
+        if lin is not None and lin[3] == self.step_count and lin[9] == self.time:
             self._linearisation = lin
 
     # -- one implicit step -------------------------------------------------------------
@@ -901,8 +903,9 @@ class BilaminarRay:
                                                               self.weights, tangent)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
-        self._linearisation = (dt, root, offset, int(self.step_count), theta, angles_per_load,
-                               np.array(load_ref, dtype=float), lu, piv)
+        self._linearisation = self._last_mobility = (
+            dt, root, offset, int(self.step_count), theta, angles_per_load, np.array(load_ref, dtype=float),
+            lu, piv, self.time)
         _, velocities, _ = self._kinematics(theta, omega, np.zeros_like(theta), root)
         u_free = velocities - (coupling @ np.asarray(load_ref, dtype=float).ravel()).reshape(-1, 2)
         return u_free, coupling
@@ -1039,7 +1042,7 @@ class BilaminarRay:
         lin = self._linearisation
         if lin is None or lin[0] != dt or lin[1] is not root or lin[2] != offset or lin[3] != self.step_count:
             return None
-        _, _, _, _, theta, angles_per_load, load_ref, _, _ = lin
+        _, _, _, _, theta, angles_per_load, load_ref, _, _, _ = lin
         return theta - self.angles + angles_per_load @ (load - load_ref).ravel()
 
     def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_tangent: bool,
