@@ -444,6 +444,28 @@ def test_rewind_keeps_the_linearisation_as_the_next_steps_start(monkeypatch) -> 
     assert np.max(np.abs(ray.angles - rewound)) < 10 * ray.newton_tol
 
 
+def test_newton_stops_when_the_contraction_bounds_the_error_left_by_the_tolerance() -> None:
+    """The stopping test estimates the error left from the contraction of the last two
+    corrections: a step solved to 1e-10 rad is within 1e-10 rad of one solved to 1e-14."""
+    from aptrl.solvers.fsi.finray import _error_left
+
+    assert _error_left(1e-6, np.inf, 0) == 1e-6  # the first correction: no rate yet
+    assert _error_left(1e-8, 1e-4, 1) == pytest.approx(1e-4 / (1 - 1e-4) * 1e-8)
+    assert _error_left(2e-6, 1e-6, 1) == 2e-6  # not contracting: the correction itself
+    assert _error_left(np.nan, 1e-6, 1) == np.inf
+    ray, motion, dt = _driven_ray()
+    tight = BilaminarRay(DEFAULT, n_elements=ray.n_elements, newton_tol=1e-14)
+    state = ray.get_state()
+    rng = np.random.default_rng(6)
+    for k in range(41, 61):
+        load = rng.normal(0, 0.5, (ray.n_elements + 1, 2))
+        tight.set_state(state)
+        for r in (ray, tight):
+            r.step(dt, motion.root_state(k * dt), 0.0019, load)
+        assert np.max(np.abs(ray.angles - tight.angles)) <= ray.newton_tol
+        state = ray.get_state()
+
+
 def test_get_state_set_state_round_trip_is_bit_identical() -> None:
     ray, motion, dt = _driven_ray()
     n = ray.n_elements

@@ -480,6 +480,21 @@ def _lu_solve_many(lu, piv, b):
 
 
 @njit(cache=True, error_model="numpy")
+def _error_left(norm, previous, iteration):
+    """Bound on the error left after a Newton correction of size ``norm`` (the one before it
+    ``previous``): from the second correction on, the contraction rate ``q = norm / previous``
+    gives ``q / (1 - q) norm`` (the stopping test of Hairer & Wanner's RADAU5, Solving ODEs II,
+    sec. IV.8); the correction itself for the first one, or while the iteration does not contract.
+    Non-finite when the correction is."""
+    if not np.isfinite(norm):
+        return np.inf
+    if iteration > 0 and norm < previous:
+        q = norm / previous
+        return min(norm, q / (1.0 - q) * norm)
+    return norm
+
+
+@njit(cache=True, error_model="numpy")
 def _newton(
     theta_n,
     omega_0,
@@ -528,11 +543,12 @@ def _newton(
         )
         correction = _lu_solve(tangent, _lu_factor(tangent), residual)
         increment -= correction
-        norm = np.max(np.abs(correction))
-        if not np.isfinite(norm):
+        norm, previous = np.max(np.abs(correction)), norm
+        error = _error_left(norm, previous, it)
+        if not np.isfinite(error):
             return increment, it + 1, np.inf
-        if norm <= tol:
-            return increment, it + 1, norm
+        if error <= tol:
+            return increment, it + 1, error
     return increment, max_iter, norm
 
 
@@ -549,11 +565,12 @@ def _newton_chord(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc, c
                              root_acc, c_bend, c_clamp, shear_h, d, beta, offset)
         correction = _lu_solve(lu, piv, residual)
         increment -= correction
-        norm = np.max(np.abs(correction))
-        if not np.isfinite(norm):
+        norm, previous = np.max(np.abs(correction)), norm
+        error = _error_left(norm, previous, it)
+        if not np.isfinite(error):
             return increment, it + 1, np.inf
-        if norm <= tol:
-            return increment, it + 1, norm
+        if error <= tol:
+            return increment, it + 1, error
     return increment, max_iter, norm
 
 
