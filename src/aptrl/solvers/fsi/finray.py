@@ -517,11 +517,14 @@ def _newton(
 ):
     """Newton on the increment theta_{n+1} - theta_n from the initial guess ``increment``.
 
-    Returns (increment, iterations, last correction norm); the norm is inf when the
-    iterate became non-finite and > tol when ``max_iter`` was reached.
+    Returns (increment, iterations, error bound, LU factors and pivots of the last iterate's
+    tangent); the bound is inf when the iterate became non-finite and > tol when ``max_iter``
+    was reached.
     """
     increment = increment.copy()
     norm = np.inf
+    lu = np.empty((0, 0))
+    piv = np.empty(0, dtype=np.int64)
     for it in range(max_iter):
         theta = theta_n + increment
         residual, tangent, _ = _residual_and_tangent(
@@ -541,15 +544,17 @@ def _newton(
             beta,
             offset,
         )
-        correction = _lu_solve(tangent, _lu_factor(tangent), residual)
+        piv = _lu_factor(tangent)
+        lu = tangent
+        correction = _lu_solve(lu, piv, residual)
         increment -= correction
         norm, previous = np.max(np.abs(correction)), norm
         error = _error_left(norm, previous, it)
         if not np.isfinite(error):
-            return increment, it + 1, np.inf
+            return increment, it + 1, np.inf, lu, piv
         if error <= tol:
-            return increment, it + 1, error
-    return increment, max_iter, norm
+            return increment, it + 1, error, lu, piv
+    return increment, max_iter, norm, lu, piv
 
 
 @njit(cache=True, error_model="numpy")
@@ -584,7 +589,8 @@ def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, a
     Newton first keeps the factors ``lu, piv`` of a nearby tangent (at most 6 corrections;
     full Newton from the same start if that does not converge).
 
-    Returns (theta, omega, acc, aux, iterations, last correction norm).
+    Returns (theta, omega, acc, aux, iterations, error bound, the LU factors and pivots of
+    the tangent Newton used last: its own last iterate's, or ``lu, piv`` after a chord).
     """
     n = theta_n.size
     aux_0 = np.empty(n)
@@ -602,8 +608,9 @@ def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, a
                                                     root_acc, c_bend, c_clamp, shear_h, d, beta, offset,
                                                     start, tol, min(6, max_iter), lu, piv)
     if not norm <= tol:
-        increment, iterations, norm = _newton(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc,
-                                              c_bend, c_clamp, shear_h, d, beta, offset, start, tol, max_iter)
+        increment, iterations, norm, lu, piv = _newton(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force,
+                                                       root_acc, c_bend, c_clamp, shear_h, d, beta, offset,
+                                                       start, tol, max_iter)
     theta = np.empty(n)
     omega = np.empty(n)
     acc = np.empty(n)
@@ -613,7 +620,7 @@ def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, a
         omega[i] = omega_0[i] + c_v * increment[i]
         acc[i] = acc_0[i] + c_a * increment[i]
         aux[i] = aux_0[i] + increment[i] / beta_dt2
-    return theta, omega, acc, aux, iterations, norm
+    return theta, omega, acc, aux, iterations, norm, lu, piv
 
 
 @njit(cache=True, error_model="numpy")
@@ -637,20 +644,18 @@ def _node_kinematics(theta, omega, acc, h, root_pos, root_vel, root_acc):
 
 
 @njit(cache=True, error_model="numpy")
-def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
+def _mobility_matrix(theta, omega, c_v, h, weights, lu, piv):
     """C = J' K^{-1} J^T W (2(n+1), 2(n+1)), node-major (x0, y0, x1, y1, ...), and
     K^{-1} J^T W (n, 2(n+1)), the change of the element angles per unit change of load.
 
     J^T W maps a unit load at node i to the generalized force h n_j ds_i on every element
     j before i; J' maps dtheta_j to the velocity change h (c_v n_j - omega_j e_j) of
     every node beyond j, so both are prefix/suffix structures and C costs O(n^2) after
-    the solve. Also returns the LU factors of K (for the chord Newton of a nearby step).
+    the solve. ``lu, piv``: the LU factors of K (:func:`_lu_factor`).
     """
     n = theta.size
     m = 2 * (n + 1)
     ex, ey = np.cos(theta), np.sin(theta)
-    lu = tangent.copy()
-    piv = _lu_factor(lu)
     # x = K^{-1} J^T W; column (i, c) of J^T W is h ds_i n_j[c] for the elements j < i, so
     # column (i, c) of x is h ds_i times the prefix sum over j < i of K^{-1}[:, j] n_j[c]:
     # K^{-1} (n columns) and the prefix sums cost half the solves with J^T W (2n + 2 columns)
@@ -665,16 +670,20 @@ def _mobility_matrix(theta, omega, c_v, h, weights, tangent):
             x[r, 2 * i] = -h * weights[i] * sum_y
             x[r, 2 * i + 1] = h * weights[i] * sum_x
     # C = J' x: node i's row is the sum over the elements j < i of h (c_v n_j - omega_j e_j) x_j.
+    # (the running rows in scratch, which aliases no row of C: the loops vectorise)
     coupling = np.zeros((m, m))
+    sum_x = np.zeros(m)
+    sum_y = np.zeros(m)
     for j in range(n):
         dvx = h * (-c_v * ey[j] - omega[j] * ex[j])
         dvy = h * (c_v * ex[j] - omega[j] * ey[j])
-        above_x, above_y = coupling[2 * j], coupling[2 * j + 1]
-        row_x, row_y, xj = coupling[2 * (j + 1)], coupling[2 * (j + 1) + 1], x[j]
         for c in range(m):
-            row_x[c] = above_x[c] + dvx * xj[c]
-            row_y[c] = above_y[c] + dvy * xj[c]
-    return coupling, x, lu, piv
+            sum_x[c] = sum_x[c] + dvx * x[j, c]
+            sum_y[c] = sum_y[c] + dvy * x[j, c]
+        for c in range(m):
+            coupling[2 * (j + 1), c] = sum_x[c]
+            coupling[2 * (j + 1) + 1, c] = sum_y[c]
+    return coupling, x
 
 
 # ---------------------------------------------------------------------------------------
@@ -908,16 +917,19 @@ class BilaminarRay:
         not changed.
 
         C = J'(theta_{n+1}) K^{-1} J^T W by the implicit-function theorem on R = 0, with
-        K the converged Newton tangent, J^T W the load's generalized force per unit
-        load, and J' = d(node velocity)/d(theta_{n+1}) through the integrator.
+        K the Newton tangent, J^T W the load's generalized force per unit load, and
+        J' = d(node velocity)/d(theta_{n+1}) through the integrator. K is the one factorised
+        for Newton's last correction, at an iterate within that correction of theta_{n+1}
+        (at most ~1e-6 rad, so C is exact to about that relative error; C only enters
+        through the coupled solve, whose slip the nonlinear step then checks).
         """
         if load_ref is None:
             load_ref = np.zeros((self.n_elements + 1, 2))
         dt, offset, force = self._check_step_input(dt, root, epsilon, load_ref)
-        theta, omega, _, _, tangent = self._solve_step(dt, root, offset, force, True)
+        theta, omega, _, _, (lu, piv) = self._solve_step(dt, root, offset, force, True)
         c_v = self._gamma / (self._beta_n * dt)
-        coupling, angles_per_load, lu, piv = _mobility_matrix(theta, omega, c_v, self.element_length,
-                                                              self.weights, tangent)
+        coupling, angles_per_load = _mobility_matrix(theta, omega, c_v, self.element_length, self.weights,
+                                                     lu, piv)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
         self._linearisation = self._last_mobility = (
@@ -947,7 +959,7 @@ class BilaminarRay:
         while True:
             theta = np.full(n, root_angle)
             for k in range(1, increments + 1):
-                theta, iterations, norm = _newton(
+                theta, iterations, norm, _, _ = _newton(
                     zeros,
                     zeros,
                     zeros,
@@ -1062,13 +1074,14 @@ class BilaminarRay:
         _, _, _, _, theta, angles_per_load, load_ref, _, _, _ = lin
         return theta - self.angles + angles_per_load @ (load - load_ref).ravel()
 
-    def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_tangent: bool,
+    def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_factors: bool,
                     guess: np.ndarray | None = None, factors: tuple | None = None):
         """Generalized-alpha predictor and Newton solve of R(theta_{n+1}) = 0.
 
-        Post-condition: (theta, omega, acc, aux, tangent) at t + dt with acc the true
-        angular acceleration, aux the auxiliary generalized-alpha acceleration and
-        tangent dR/dtheta at the solution (None unless ``want_tangent``). Raises
+        Post-condition: (theta, omega, acc, aux, factors) at t + dt with acc the true
+        angular acceleration, aux the auxiliary generalized-alpha acceleration and factors
+        (LU, pivots) of the tangent dR/dtheta that Newton used last (None unless
+        ``want_factors``; only with ``factors=None``, when it is Newton's own). Raises
         StructureDivergedError. The state is not changed.
         """
         am, af, gamma, beta_n = self._alpha_m, self._alpha_f, self._gamma, self._beta_n
@@ -1079,7 +1092,7 @@ class BilaminarRay:
         c_v = gamma / (beta_n * dt)
         c_a = (1.0 - am) / ((1.0 - af) * beta_n * dt**2)
         root_acc = np.asarray(root.acceleration, dtype=float)
-        theta, omega, acc, aux, iterations, norm = _alpha_step(
+        theta, omega, acc, aux, iterations, norm, lu, piv = _alpha_step(
             theta_n, omega_n, acc_n, aux_n, dt, beta_n * dt, (0.5 - beta_n) / beta_n, gamma, am, af,
             0.5 * dt**2, beta_n * dt**2, c_v, c_a, guess is None, theta_n if guess is None else guess,
             factors is not None, *(factors if factors is not None else (self._no_lu, self._no_piv)),
@@ -1091,10 +1104,7 @@ class BilaminarRay:
                 f"Newton correction of the element angles |dtheta|={norm:.3g} rad after "
                 f"{iterations} iterations (tol {self.newton_tol:g})"
             )
-        tangent = None
-        if want_tangent:
-            _, tangent, _ = self._assemble(theta, omega, acc, c_v, c_a, force, root, offset)
-        return theta, omega, acc, aux, tangent
+        return theta, omega, acc, aux, (lu, piv) if want_factors and factors is None else None
 
     def _kinematics(self, theta, omega, acc, root: RootState):
         return _node_kinematics(
