@@ -10,6 +10,7 @@ from aptrl.solvers.fsi.ib import (
     Markers,
     StrongCoupling,
     exact_fluid_matrix,
+    max_abs_difference,
     roma_kernel,
 )
 
@@ -89,6 +90,31 @@ def test_projected_velocity_at_the_points_from_the_potential_on_their_box(grid_n
     np.testing.assert_array_equal(fluid.divergence_box(u, v, xs, ys), fluid.divergence(u, v)[xs, ys])
     with pytest.raises(ValueError, match="C-contiguous"):
         fluid.subtract_gradient(u[:, ::2], v[:, ::2], phi)
+
+
+def test_box_covers_the_stencils_and_the_gradients_they_take():
+    """The compiled bounds are the numpy form's: one cell before the u stencils in x (the
+    gradient across their faces), one below the v stencils in y, three past every stencil."""
+    fluid = small_channel("stretched")
+    for angle in (-0.3, 0.0, 0.3, 0.5):
+        first = Markers.build(fluid.grid, *plate(angle)).first
+        (lo_u, lo_v), (hi_u, hi_v) = first.min(axis=0).tolist(), first.max(axis=0).tolist()
+        expected = (slice(min(lo_u[0] - 1, lo_v[0]), max(hi_u[0], hi_v[0]) + 3),
+                    slice(min(lo_u[1], lo_v[1] - 1), max(hi_u[1], hi_v[1]) + 3))
+        assert Markers.build(fluid.grid, *plate(angle)).box == expected
+
+
+def test_max_abs_difference_is_numpys_and_keeps_nan():
+    rng = np.random.default_rng(8)
+    a, b = rng.normal(size=(41, 2)), rng.normal(size=(41, 2))
+    assert max_abs_difference(a, b) == np.max(np.abs(a - b))
+    assert max_abs_difference(a, a) == 0.0
+    for where in (0, 40):  # a NaN first or last is reported, not skipped
+        bad = a.copy()
+        bad[where, 1] = np.nan
+        assert np.isnan(max_abs_difference(bad, b)) and np.isnan(max_abs_difference(b, bad))
+    bad[3, 0] = np.inf
+    assert np.isnan(max_abs_difference(bad, b))
 
 
 def test_points_near_the_boundary_or_outside_the_uniform_core_are_rejected():

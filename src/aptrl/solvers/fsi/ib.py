@@ -252,6 +252,22 @@ def _gather_gradient(phi, i0, j0, inv_cx, inv_cy, first, kernel, out):
         out[k, 1] -= total
 
 
+@numba.njit(cache=True)
+def _box_bounds(first):  # pragma: no cover
+    """:attr:`Markers.box` from the stencils' first indices ``[k, component, axis]``: x from
+    one cell before the u stencils (and the v stencils) to 3 past either; y from one cell
+    below the v stencils (and the u stencils) to 3 past either."""
+    lo = first[0].copy()
+    hi = first[0].copy()
+    for k in range(1, first.shape[0]):
+        for c in range(2):
+            for a in range(2):
+                lo[c, a] = min(lo[c, a], first[k, c, a])
+                hi[c, a] = max(hi[c, a], first[k, c, a])
+    return (min(lo[0, 0] - 1, lo[1, 0]), max(hi[0, 0], hi[1, 0]) + 3,
+            min(lo[0, 1], lo[1, 1] - 1), max(hi[0, 1], hi[1, 1]) + 3)
+
+
 @dataclass(frozen=True, eq=False)
 class Markers:
     """Lagrangian points on the grid: their kernel stencils, and ``J`` and ``S``.
@@ -303,10 +319,8 @@ class Markers:
     def box(self) -> tuple[slice, slice]:
         """The cells whose potential ``J G phi`` reads: the stencils plus one cell across
         the faces whose gradient they take."""
-        (lo_u, lo_v), (hi_u, hi_v) = self.first.min(axis=0).tolist(), self.first.max(axis=0).tolist()
-        xs = slice(min(lo_u[0] - 1, lo_v[0]), max(hi_u[0], hi_v[0]) + 3)
-        ys = slice(min(lo_u[1], lo_v[1] - 1), max(hi_u[1], hi_v[1]) + 3)
-        return xs, ys
+        x0, x1, y0, y1 = _box_bounds(self.first)
+        return slice(x0, x1), slice(y0, y1)
 
     @functools.cached_property
     def patch(self) -> tuple[tuple[slice, slice], tuple[slice, slice], np.ndarray]:
@@ -526,6 +540,21 @@ class CoupledForce:
 
 
 @numba.njit(cache=True)
+def max_abs_difference(a, b):  # pragma: no cover
+    """``max |a - b|`` over two arrays of one shape, NaN if any difference is (numpy's
+    ``np.max(np.abs(a - b))`` in one compiled pass: the coupling's slip tests, a few per step)."""
+    fa, fb = a.ravel(), b.ravel()
+    largest = 0.0
+    for i in range(fa.size):
+        d = abs(fa[i] - fb[i])
+        if d != d:
+            return d
+        if d > largest:
+            largest = d
+    return largest
+
+
+@numba.njit(cache=True)
 def _preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
     """``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step) in one pass, the
     operations of ``(dt * A_1 + C)`` and then ``M_ii += alpha``."""
@@ -604,7 +633,7 @@ class StrongCoupling:
         ref = self._reference_points
         dx, _ = markers.grid.core_spacing
         if (ref is None or ref.shape != markers.points.shape
-                or np.max(np.abs(markers.points - ref)) > self.refresh_distance * dx):
+                or max_abs_difference(markers.points, ref) > self.refresh_distance * dx):
             if self._green is None:
                 self._fluid_matrix = exact_fluid_matrix(self.fluid, markers, 1.0)
             else:
@@ -689,6 +718,7 @@ class StrongCoupling:
             lu = _getrf(_preconditioner(self._fluid_matrix, dt, C, alpha))
             self._lu, self._lu_key, self._lu_mobility = lu, key, mobility
         target = u_free.ravel()
+        zero = np.zeros(n2)
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):
             increment = _getrs(lu, slip)
@@ -702,7 +732,7 @@ class StrongCoupling:
             v[v_patch] += dv
             body = target - C @ force
             slip = body - alpha * force - at_points()
-            residual = float(np.max(np.abs(slip)))
+            residual = max_abs_difference(slip, zero)
             if residual <= self.tolerance:
                 return CoupledForce(fluid, u, v, phi_hat, force.reshape(-1, 2), body.reshape(-1, 2),
                                     residual, iteration, step_key)

@@ -86,7 +86,7 @@ from .errors import SimulationDiverged
 from .finray import BilaminarRay, BilaminarRayParams, RayState, StructureDivergedError
 from .fluid import MAX_VISCOUS_NUMBER, FlowBoundaries, FlowState, FluidSolver, stable_cfl
 from .grid import Grid
-from .ib import CoupledForce, CouplingNotConverged, CouplingResult, Markers, StrongCoupling
+from .ib import CoupledForce, CouplingNotConverged, CouplingResult, Markers, StrongCoupling, max_abs_difference
 from .kinematics import PitchPlunge
 
 #: the ways :meth:`FinRaySimulation.advance` splits a span at high CFL (``FinRayConfig.substep_split``)
@@ -520,7 +520,7 @@ class FinRaySimulation:
                     initial_force=-load_ref if coupled is None else None, dt=dt,
                     reuse_factorisation=chord, start=coupled)
                 ray.step(dt, root, epsilon, -coupled.force)  # load: the fluid on the ray
-                slip = float(np.max(np.abs(ray.velocities - coupled.body_velocity)))
+                slip = max_abs_difference(ray.velocities, coupled.body_velocity)
                 if slip <= c.slip_tolerance or coupling_pass == c.max_coupling_passes:
                     return coupled, coupling_pass, slip
                 load_ref = -coupled.force
