@@ -644,6 +644,38 @@ def _node_kinematics(theta, omega, acc, h, root_pos, root_vel, root_acc):
 
 
 @njit(cache=True, error_model="numpy")
+def _weighted_load(weights, load, out):
+    """``out = weights[:, None] * load``; False if any entry of ``load`` is not finite."""
+    finite = True
+    for i in range(weights.size):
+        for c in range(2):
+            x = load[i, c]
+            finite = finite and math.isfinite(x)
+            out[i, c] = weights[i] * x
+    return finite
+
+
+@njit(cache=True, error_model="numpy")
+def _root_reactions(mass, accelerations, force, theta, angle, offset, d, c_clamp, shear_h, velocity,
+                    angular_velocity, offset_rate):
+    """Root reactions of a state (:class:`RootReactions`): the d'Alembert force
+    sum_i (m_i x_i'' - F_i), the moment -dE/dbeta and offset force dE/dDelta0 of the clamp and
+    the core's shear (u_sum = sum_j (Delta0 + d (theta_j - beta))), and the power they put in."""
+    force_root = np.zeros(2)
+    for i in range(mass.size):
+        for c in range(2):
+            force_root[c] += mass[i] * accelerations[i, c] - force[i, c]
+    u_sum = 0.0
+    for j in range(theta.size):
+        u_sum += offset + d * (theta[j] - angle)
+    moment = -c_clamp * (theta[0] - angle) - shear_h * d * u_sum
+    offset_force = shear_h * u_sum
+    power = (force_root[0] * velocity[0] + force_root[1] * velocity[1] + moment * angular_velocity
+             + offset_force * offset_rate)
+    return force_root, moment, offset_force, power
+
+
+@njit(cache=True, error_model="numpy")
 def _mobility_matrix(theta, omega, c_v, h, weights, lu, piv):
     """C = J' K^{-1} J^T W (2(n+1), 2(n+1)), node-major (x0, y0, x1, y1, ...), and
     K^{-1} J^T W (n, 2(n+1)), the change of the element angles per unit change of load.
@@ -1033,11 +1065,11 @@ class BilaminarRay:
         expected = (self.n_elements + 1, 2)
         if load.shape != expected:
             raise ValueError(f"load must have shape {expected} (nodes, xy), got {load.shape}")
-        # the sum is finite only if every entry is (an overflow falls through to the exact check)
-        if not math.isfinite(load.sum()) and not np.all(np.isfinite(load)):
+        force = np.empty(expected)
+        if not _weighted_load(self.weights, load, force):
             bad = np.flatnonzero(~np.all(np.isfinite(load), axis=1))
             raise ValueError(f"load is not finite at nodes {bad.tolist()}")
-        return np.ascontiguousarray(self.weights[:, None] * load)
+        return force
 
     def _check_step_input(
         self, dt: float, root: RootState, epsilon: float, load: np.ndarray
@@ -1129,11 +1161,10 @@ class BilaminarRay:
     def _set(self, theta, omega, acc, aux, root, offset, time, step_count, force, offset_rate):
         """Store the new state and its root reactions (d'Alembert force, dE/dbeta, dE/dDelta0)."""
         self._store(theta, omega, acc, aux, root, offset, time, step_count)
-        force_root = np.sum(self._mass[:, None] * self.accelerations - force, axis=0)
-        u_sum = float(np.sum(offset + self._d * (theta - root.angle)))
-        moment = -self._c_clamp * (theta[0] - root.angle) - self._shear_h * self._d * u_sum
-        offset_force = self._shear_h * u_sum
-        power = float(force_root @ root.velocity) + moment * root.angular_velocity + offset_force * offset_rate
+        force_root, moment, offset_force, power = _root_reactions(
+            self._mass, self.accelerations, force, theta, float(root.angle), float(offset), self._d,
+            self._c_clamp, self._shear_h, np.asarray(root.velocity, dtype=float), float(root.angular_velocity),
+            float(offset_rate))
         self._reactions = RootReactions(
             force=force_root,
             moment=float(moment),
