@@ -104,6 +104,21 @@ def test_box_covers_the_stencils_and_the_gradients_they_take():
         assert Markers.build(fluid.grid, *plate(angle)).box == expected
 
 
+def test_spreading_on_the_patch_is_spreading_on_the_grid():
+    """The coupling's correction: spread on the markers' patch, added into the fields, with its
+    divergence on the box, equals the full-grid spreading and divergence there, bit for bit."""
+    fluid = small_channel("stretched")
+    markers = Markers.build(fluid.grid, *plate(0.3))
+    force = np.random.default_rng(9).normal(size=(markers.size, 2))
+    u, v = fluid.state.u.copy(), fluid.state.v.copy()
+    du, dv = markers.spread(force, 0.01)
+    div = markers.spread_into_patch(force, 0.01, u, v, fluid.inv_dx, fluid.inv_dy)
+    np.testing.assert_array_equal(u, fluid.state.u + du)
+    np.testing.assert_array_equal(v, fluid.state.v + dv)
+    xs, ys = markers.box
+    np.testing.assert_array_equal(div, fluid.divergence(du, dv)[xs, ys])
+
+
 def test_max_abs_difference_is_numpys_and_keeps_nan():
     rng = np.random.default_rng(8)
     a, b = rng.normal(size=(41, 2)), rng.normal(size=(41, 2))

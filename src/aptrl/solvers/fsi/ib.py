@@ -253,6 +253,26 @@ def _gather_gradient(phi, i0, j0, inv_cx, inv_cy, first, kernel, out):
 
 
 @numba.njit(cache=True)
+def _spread_on_patch(force, scale, first, kernel, u, v, ui, uj, nui, nuj, vi, vj, nvi, nvj,
+                     inv_dx, inv_dy, bi, bj, nbi, nbj):  # pragma: no cover
+    """:meth:`Markers.spread_into_patch`: the force spread on patch-sized zero fields (patch
+    of ``u`` at ``ui, uj`` of size ``nui x nuj``, likewise ``v``), their divergence on the
+    box of ``nbi x nbj`` cells at ``bi, bj`` (returned), and the fields added into ``u, v``."""
+    du = np.zeros((nui, nuj))
+    dv = np.zeros((nvi, nvj))
+    _scatter(force, scale, first, kernel, du, dv)
+    div = np.empty((nbi, nbj))
+    _divergence(du, dv, inv_dx[bi:bi + nbi], inv_dy[bj:bj + nbj], div)
+    for i in range(nui):
+        for j in range(nuj):
+            u[ui + i, uj + j] += du[i, j]
+    for i in range(nvi):
+        for j in range(nvj):
+            v[vi + i, vj + j] += dv[i, j]
+    return div
+
+
+@numba.njit(cache=True)
 def _box_bounds(first):  # pragma: no cover
     """:attr:`Markers.box` from the stencils' first indices ``[k, component, axis]``: x from
     one cell before the u stencils (and the v stencils) to 3 past either; y from one cell
@@ -326,22 +346,25 @@ class Markers:
     def patch(self) -> tuple[tuple[slice, slice], tuple[slice, slice], np.ndarray]:
         """Where a force on the points lands: the slices of the ghosted ``u`` and ``v``
         arrays whose divergence is :attr:`box` (every node the stencils touch is inside),
-        and the stencils' first indices relative to them (for :meth:`spread_patch`)."""
+        and the stencils' first indices relative to them (for :meth:`spread_into_patch`)."""
         xs, ys = self.box
         u_slices = slice(xs.start, xs.stop + 1 + 2 * G), slice(ys.start, ys.stop + 2 * G)
         v_slices = slice(xs.start, xs.stop + 2 * G), slice(ys.start, ys.stop + 1 + 2 * G)
         return u_slices, v_slices, self.first - np.array([xs.start, ys.start])[None, None, :]
 
-    def spread_patch(self, force: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
-        """``factor S F`` on the :attr:`patch` only (the field is zero outside it): the
-        coupling's corrections cost the box, not the grid."""
+    def spread_into_patch(self, force: np.ndarray, factor: float, u: np.ndarray, v: np.ndarray,
+                          inv_dx: np.ndarray, inv_dy: np.ndarray) -> np.ndarray:
+        """``u += factor S F`` on ghosted ``u, v`` and the divergence of that increment on
+        :attr:`box` (``inv_d*``: 1 / the grid's cell widths), in one compiled pass: the
+        operations of spreading on patch-sized zero fields, the box's divergence and the patch's addition."""
         (ux, uy), (vx, vy), first = self.patch
-        u = np.zeros((ux.stop - ux.start, uy.stop - uy.start))
-        v = np.zeros((vx.stop - vx.start, vy.stop - vy.start))
+        xs, ys = self.box
         dx, dy = self.grid.core_spacing
         scale = self.weights * (factor / (dx * dy))
-        _scatter(np.ascontiguousarray(force, dtype=float), scale, first, self.kernel, u, v)
-        return u, v
+        return _spread_on_patch(np.ascontiguousarray(force, dtype=float), scale, first, self.kernel, u, v,
+                                ux.start, uy.start, ux.stop - ux.start, uy.stop - uy.start,
+                                vx.start, vy.start, vx.stop - vx.start, vy.stop - vy.start,
+                                inv_dx, inv_dy, xs.start, ys.start, xs.stop - xs.start, ys.stop - ys.start)
 
     def interpolate_projected(self, u: np.ndarray, v: np.ndarray, phi_box: np.ndarray,
                               inv_cx: np.ndarray, inv_cy: np.ndarray) -> np.ndarray:
@@ -698,7 +721,6 @@ class StrongCoupling:
                 markers.spread_into(initial_force, scale, u, v)
             phi_hat = poisson.solve_spectral(fluid.divergence(u, v), sparse=False)
         xs, ys = markers.box
-        u_patch, v_patch, _ = markers.patch
 
         def at_points() -> np.ndarray:  # J P (u* + dt/rho S F)
             return markers.interpolate_projected(u, v, poisson.synthesise_box(phi_hat, xs, ys),
@@ -724,12 +746,8 @@ class StrongCoupling:
             increment = _getrs(lu, slip)
             force += increment
             # the increment is a source on the box only: spread, differenced and added there
-            du, dv = markers.spread_patch(increment.reshape(-1, 2), scale)
-            div = np.empty((xs.stop - xs.start, ys.stop - ys.start))
-            _divergence(du, dv, fluid.inv_dx[xs], fluid.inv_dy[ys], div)
+            div = markers.spread_into_patch(increment.reshape(-1, 2), scale, u, v, fluid.inv_dx, fluid.inv_dy)
             poisson.add_solve_spectral_box(div, (xs, ys), phi_hat)
-            u[u_patch] += du
-            v[v_patch] += dv
             body = target - C @ force
             slip = body - alpha * force - at_points()
             residual = max_abs_difference(slip, zero)
