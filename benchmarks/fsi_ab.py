@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from aptrl.machine import cpu_summary
+from aptrl.provenance import git_commit
 from fsi_step import CASES, REPO, RESULTS, last_evaluation  # benchmarks/ is this script's path
 
 #: run in the child: one case, CPU time, passes per sub-step (counted round the coupled step)
@@ -111,12 +112,8 @@ def main() -> None:
     unknown = [c for c in cases if c not in (*CASES, "learned_policy")]
     if unknown or args.rounds < 1:
         parser.error(f"unknown case(s) {unknown} (choose from {[*CASES, 'learned_policy']}) or --rounds < 1")
-    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
-                            capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "src"],
-                                capture_output=True, text=True).stdout.strip())
     result: dict = {"meta": {"cpu": cpu_summary(), "cpus": os.cpu_count(), "base": args.base,
-                             "checkout": commit + (" (src modified)" if dirty else ""),
+                             "checkout": git_commit(),  # "-dirty" if a tracked file is modified
                              "command": "python " + " ".join(["benchmarks/fsi_ab.py", *sys.argv[1:]]),
                              "load_average_before": os.getloadavg()}, "cases": {}}
     with tempfile.TemporaryDirectory(prefix="fsi-ab-") as tmp:

@@ -52,6 +52,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from aptrl.machine import cpu_summary  # noqa: E402
+from aptrl.provenance import git_commit  # noqa: E402
 from aptrl.solvers.fsi import REVISION, finray, fluid, ib, poisson, simulation  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation  # noqa: E402
 
@@ -365,8 +366,7 @@ def main() -> None:
         "cpu": cpu_summary(), "cpus": os.cpu_count(), "python": platform.python_version(),
         "numpy": np.__version__, "solver_revision": REVISION, "load_average_before": load_before,
         "command": "python " + " ".join(["benchmarks/fsi_step.py", *sys.argv[1:]]),
-        "git_commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
-                                     capture_output=True, text=True).stdout.strip()}}
+        "git_commit": git_commit()}}
     result["step"] = step_loop(FinRayConfig(), args.steps)
     print(json.dumps(result["step"], indent=1), flush=True)
     if args.reference:
