@@ -13,7 +13,7 @@ process for each side, on one thread, base first in odd rounds and last in even 
 drift of the machine's speed does not favour one side); the numba kernels of both sides are compiled
 and cached before any timing. The base side is the base commit's ``src`` (``git archive``).
 
-Writes ``benchmarks/results/fsi_ab.json``: per case and side the CPU seconds of every round and
+Writes ``benchmarks/results/fsi_ab.json`` (``--out`` another name): per case and side the CPU seconds of every round and
 their median, the sub-steps and coupling passes per sub-step, and the episode's totals (equal
 to round-off, or not: whether the change moved results), with the ratio of the medians.
 """
@@ -107,6 +107,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--cases", default="unactuated,best_thrust,learned_policy")
     parser.add_argument("--policy-run", default=str(REPO / "docs" / "results" / "p13-thrust-s0"))
+    parser.add_argument("--out", default="fsi_ab.json", help="file name under benchmarks/results")
     args = parser.parse_args()
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     unknown = [c for c in cases if c not in (*CASES, "learned_policy")]
@@ -155,7 +156,7 @@ def main() -> None:
                                  "ratio": entry["ratio_of_medians"]}}), flush=True)
     result["meta"]["load_average_after"] = os.getloadavg()
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "fsi_ab.json").write_text(json.dumps(result, indent=2) + "\n")
+    (RESULTS / args.out).write_text(json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":
