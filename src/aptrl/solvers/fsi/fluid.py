@@ -252,12 +252,24 @@ def _fill_ghosts(u, v, U, V, nx, ny, outlet):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _advance(out, start, rhs, previous, dt, c_new, c_old):
-    """``out = start + dt (c_new rhs + c_old previous)`` on the physical nodes (ghosted arrays)."""
-    for i in range(rhs.shape[0]):
-        for j in range(rhs.shape[1]):
-            out[i + G, j + G] = start[i + G, j + G] + dt * (c_new * rhs[i, j]
-                                                            + c_old * previous[i, j])
+def _advanced(start, rhs, previous, dt, c_new, c_old):
+    """A new ghosted array: ``start + dt (c_new rhs + c_old previous)`` on the physical nodes,
+    ``start`` on the ghosts (one pass instead of a copy and an update)."""
+    out = np.empty_like(start)
+    ni, nj = rhs.shape
+    nk = start.shape[1]
+    for i in range(start.shape[0]):
+        if G <= i < G + ni:
+            for j in range(G):
+                out[i, j] = start[i, j]
+            for j in range(nj):
+                out[i, j + G] = start[i, j + G] + dt * (c_new * rhs[i - G, j] + c_old * previous[i - G, j])
+            for j in range(G + nj, nk):
+                out[i, j] = start[i, j]
+        else:
+            for j in range(nk):
+                out[i, j] = start[i, j]
+    return out
 
 
 @numba.njit(cache=True)
@@ -535,9 +547,8 @@ class FluidSolver:
         r = dt / (s.dt or dt)
         c_new, c_old = (1.0, 0.0) if first else (1.0 + 0.5 * r, -0.5 * r)
         old_u, old_v = (ru, rv) if first else (s.rhs_u, s.rhs_v)
-        us, vs = s.u.copy(), s.v.copy()
-        _advance(us, s.u, ru, old_u, dt, c_new, c_old)
-        _advance(vs, s.v, rv, old_v, dt, c_new, c_old)
+        us = _advanced(s.u, ru, old_u, dt, c_new, c_old)
+        vs = _advanced(s.v, rv, old_v, dt, c_new, c_old)
         s.rhs_u, s.rhs_v = ru, rv
         nx, ny = self.grid.shape
         if self.bc.x[0] == "periodic":  # face nx is face 0
