@@ -256,3 +256,26 @@ def test_a_continued_pass_equals_a_restarted_one():
         coupling.solve_force(u.copy(), v, markers, kick, C, start=other)
     with pytest.raises(ValueError, match="initial_force or start"):
         coupling.solve_force(u, v, markers, kick, C, initial_force=other.force, start=other)
+
+
+def test_overwriting_the_prediction_gives_the_copys_result():
+    """``overwrite_flow=True`` (the simulation's first pass) forces the prediction in place: the
+    same force and flow bit for bit as from a copy, and the step can still be continued."""
+    fluid = FluidSolver(Grid.uniform(48, 48, (-L, L), (-L, L)), 1e-6, 5e-4,
+                        FlowBoundaries(("velocity", "velocity"), velocity=(0.0, 0.0)))
+    markers = Markers.build(fluid.grid, *plate(0.2, 11, (-L / 2, 0.0)))
+    C = fluid.dt / 0.4 * np.eye(2 * markers.size)
+    kick = np.tile([0.0, 0.01], (markers.size, 1))
+    u, v = fluid.predict()
+    u0, v0 = u.copy(), v.copy()
+    coupling = StrongCoupling(fluid, tolerance=1e-9)
+    copied = coupling.solve(u, v, markers, kick, C, initial_force=0.5 * kick)
+    assert np.array_equal(u, u0) and np.array_equal(v, v0)  # the default leaves them alone
+    in_place = coupling.solve_force(u, v, markers, kick, C, initial_force=0.5 * kick, overwrite_flow=True).project()
+    assert in_place.u is u and in_place.v is v
+    assert np.array_equal(in_place.force, copied.force) and np.array_equal(in_place.u, copied.u)
+    assert np.array_equal(in_place.v, copied.v)
+    # an overwritten prediction is still the step's key: a rejected force is continued
+    u, v = u0.copy(), v0.copy()
+    first = coupling.solve_force(u, v, markers, kick, C, initial_force=0.5 * kick, overwrite_flow=True)
+    assert coupling.solve_force(u, v, markers, kick, C, start=first).project().u is u

@@ -677,7 +677,7 @@ class StrongCoupling:
                     u_free: np.ndarray, mobility: np.ndarray | None = None,
                     initial_force: np.ndarray | None = None, dt: float | None = None,
                     reuse_factorisation: bool = False,
-                    start: CoupledForce | None = None) -> CoupledForce:
+                    start: CoupledForce | None = None, overwrite_flow: bool = False) -> CoupledForce:
         """The coupled force for the predicted (ghosted) ``u*, v*`` of a step ``dt`` (default:
         the fluid's nominal step), its flow not yet projected (:class:`CoupledForce`).
 
@@ -699,6 +699,10 @@ class StrongCoupling:
                 its unprojected flow (taken over: ``start`` can then not be projected),
                 which equals starting from ``initial_force = start.force`` to round-off
                 but saves the spreading and the forward transform of the grid.
+            overwrite_flow: ``u_star, v_star`` may be overwritten (they become the coupled
+                force's flow instead of a copy of them): for a caller that does not use its
+                prediction again, such as the simulation's step. The arrays stay the step's
+                key for ``start=``; a failure's diagnosis then reads the forced flow.
         """
         fluid, poisson, n2 = self.fluid, self.fluid.poisson, 2 * markers.size
         dt = fluid.dt if dt is None else float(dt)
@@ -715,7 +719,7 @@ class StrongCoupling:
             force = start.force.ravel().astype(float)
         else:
             force = np.zeros(n2)
-            u, v = u_star.copy(), v_star.copy()
+            u, v = (u_star, v_star) if overwrite_flow else (u_star.copy(), v_star.copy())
             if initial_force is not None:
                 force = initial_force.ravel().astype(float)
                 markers.spread_into(initial_force, scale, u, v)

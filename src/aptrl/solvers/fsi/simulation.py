@@ -515,10 +515,11 @@ class FinRaySimulation:
                     u_free, mobility = ray.mobility(dt, root, epsilon, load_ref=load_ref)
                 # the first pass starts from the extrapolated load, a later one from the last
                 # pass's force (= -load_ref) and its unprojected flow
+                # the prediction is used by this step's first pass only: it may be overwritten
                 coupled = self.coupling.solve_force(
                     u_star, v_star, markers, u_free, mobility,
                     initial_force=-load_ref if coupled is None else None, dt=dt,
-                    reuse_factorisation=chord, start=coupled)
+                    reuse_factorisation=chord, start=coupled, overwrite_flow=True)
                 ray.step(dt, root, epsilon, -coupled.force)  # load: the fluid on the ray
                 slip = max_abs_difference(ray.velocities, coupled.body_velocity)
                 if slip <= c.slip_tolerance or coupling_pass == c.max_coupling_passes:
