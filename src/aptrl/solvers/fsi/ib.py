@@ -415,14 +415,16 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
     """
     n = first.shape[0]
     A = np.empty((2 * n, 2 * n))
-    for k in range(n):
-        for c in range(2):
-            kx0, kx1, kx2 = kernel[k, c, 0, 0], kernel[k, c, 0, 1], kernel[k, c, 0, 2]
-            ky0, ky1, ky2 = kernel[k, c, 1, 0], kernel[k, c, 1, 1], kernel[k, c, 1, 2]
-            for l in range(k, n):
-                for d in range(2):
-                    if l == k and d < c:
-                        continue  # the lower triangle is the mirror image (below)
+    for c in range(2):
+        for d in range(2):
+            R = responses[c, d]  # one view per component pair, not per entry
+            for k in range(n):
+                kx0, kx1, kx2 = kernel[k, c, 0, 0], kernel[k, c, 0, 1], kernel[k, c, 0, 2]
+                ky0, ky1, ky2 = kernel[k, c, 1, 0], kernel[k, c, 1, 1], kernel[k, c, 1, 2]
+                fi = first[k, c, 0] + centre[0] - 2
+                fj = first[k, c, 1] + centre[1] - 2
+                # the upper triangle (l > k, or l = k with d >= c); the lower is its mirror image
+                for l in range(k if d >= c else k + 1, n):
                     # correlations p[a - a2 + 2] = sum k[a] l[a2], summed in the order of
                     # the loops over a, a2 (kept in registers)
                     lx0, lx1, lx2 = kernel[l, d, 0, 0], kernel[l, d, 0, 1], kernel[l, d, 0, 2]
@@ -431,9 +433,8 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
                           kx1 * lx0 + kx2 * lx1, kx2 * lx0)
                     py = (ky0 * ly2, ky0 * ly1 + ky1 * ly2, ky0 * ly0 + ky1 * ly1 + ky2 * ly2,
                           ky1 * ly0 + ky2 * ly1, ky2 * ly0)
-                    si = first[k, c, 0] - first[l, d, 0] + centre[0] - 2
-                    sj = first[k, c, 1] - first[l, d, 1] + centre[1] - 2
-                    R = responses[c, d]
+                    si = fi - first[l, d, 0]
+                    sj = fj - first[l, d, 1]
                     total = 0.0
                     for p in range(5):
                         row = 0.0
