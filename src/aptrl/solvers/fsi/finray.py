@@ -829,7 +829,8 @@ class BilaminarRay:
         self._gamma = 0.5 + self._alpha_f - self._alpha_m
         self._beta_n = 0.25 * (self._gamma + 0.5) ** 2
         # Start as the straight ray at rest on a fixed root, so a new instance is usable at once.
-        #: (dt, root, offset, step_count, angles, d angles / d load, load) of the last mobility()
+        #: (dt, root, offset, step_count, angles, d angles / d load, load, LU, pivots of K, time) of
+        #: the last mobility(), while it is a guess for this very step
         self._linearisation: tuple | None = None
         #: the last mobility()'s linearisation, kept past the step it was made for (rewind)
         self._last_mobility: tuple | None = None
