@@ -41,12 +41,8 @@ import numpy as np  # noqa: E402
 from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.provenance import git_commit  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
+from fsi_step import CASES, REPO, RESULTS  # noqa: E402  (benchmarks/ is this script's path)
 
-REPO = Path(__file__).resolve().parent.parent
-RESULTS = Path(__file__).parent / "results"
-#: offset paths epsilon0 sin(2 pi f t + phi): the unactuated ray and the baseline's best-thrust
-#: sinusoid (benchmarks/fsi_step.py's CASES)
-CASES = {"unactuated": (0.0, 0.0), "best_thrust": (0.003, 1.5 * np.pi)}
 _IMPORT = re.compile(r"\b(from|import)\s+aptrl\b")
 
 
@@ -62,7 +58,7 @@ def base_package(commit: str, into: Path) -> Path:
     for path in package.rglob("*.py"):
         text = path.read_text()
         text = _IMPORT.sub(lambda m: f"{m.group(1)} aptrl_base", text).replace("aptrl.", "aptrl_base.")
-        path.write_text(text.replace("aptrl_base_base", "aptrl_base"))
+        path.write_text(text)
     return into
 
 
@@ -77,7 +73,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.blocks < 2 or args.block < 1 or args.warm_up < 0:
         parser.error("--blocks must be >= 2, --block >= 1 and --warm-up >= 0")
-    epsilon0, phase = CASES[args.case]
+    epsilon0, phase_deg = CASES[args.case]  # offset path epsilon0 sin(2 pi f t + phi)
+    phase = float(np.radians(phase_deg))
     with tempfile.TemporaryDirectory(prefix="fsi-paired-") as tmp:
         sys.path.insert(0, str(base_package(args.base, Path(tmp))))
         base_simulation = importlib.import_module("aptrl_base.solvers.fsi.simulation")

@@ -32,7 +32,6 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -40,9 +39,9 @@ from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.provenance import git_commit  # noqa: E402
 from aptrl.solvers.fsi import fluid  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
+from fsi_step import CASES, RESULTS  # noqa: E402  (benchmarks/ is this script's path)
 
-RESULTS = Path(__file__).parent / "results"
-EPSILON0, PHASE = 0.003, 1.5 * np.pi  # the best-thrust sinusoid of fsi_step.CASES (270 deg)
+EPSILON0, PHASE = CASES["best_thrust"][0], float(np.radians(CASES["best_thrust"][1]))  # the best-thrust sinusoid
 
 
 def offset(k: int, dt: float) -> float:
