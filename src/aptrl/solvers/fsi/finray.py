@@ -282,6 +282,24 @@ class RayState:
     reactions: RootReactions
 
 
+@dataclass(frozen=True, eq=False)
+class _Linearisation:
+    """What :meth:`BilaminarRay.mobility` found for one step: the step it was made for (``dt``,
+    ``root``, ``offset``, from ``step_count`` at ``time``), the angles at its end under
+    ``load``, their change per unit load, and the LU factors of the tangent there."""
+
+    dt: float
+    root: RootState
+    offset: float
+    step_count: int
+    time: float
+    angles: np.ndarray
+    angles_per_load: np.ndarray
+    load: np.ndarray
+    lu: np.ndarray
+    piv: np.ndarray
+
+
 # ---------------------------------------------------------------------------------------
 # Compiled kernels: residual, tangent and Newton iteration of one implicit step.
 # ---------------------------------------------------------------------------------------
@@ -829,11 +847,10 @@ class BilaminarRay:
         self._gamma = 0.5 + self._alpha_f - self._alpha_m
         self._beta_n = 0.25 * (self._gamma + 0.5) ** 2
         # Start as the straight ray at rest on a fixed root, so a new instance is usable at once.
-        #: (dt, root, offset, step_count, angles, d angles / d load, load, LU, pivots of K, time) of
         #: the last mobility(), while it is a guess for this very step
-        self._linearisation: tuple | None = None
-        #: the last mobility()'s linearisation, kept past the step it was made for (rewind)
-        self._last_mobility: tuple | None = None
+        self._linearisation: _Linearisation | None = None
+        #: the last mobility(), kept past the step it was made for (rewind)
+        self._last_mobility: _Linearisation | None = None
         self._no_lu, self._no_piv = np.zeros((1, 1)), np.zeros(1, dtype=np.int64)  # "no factors" for _alpha_step
         self.reset(RootState.at_rest())
 
@@ -901,7 +918,7 @@ class BilaminarRay:
         from the predictor): a coupled step that is repeated under a corrected load."""
         lin = self._last_mobility  # step() has cleared self._linearisation (_store)
         self.set_state(state)
-        if lin is not None and lin[3] == self.step_count and lin[9] == self.time:
+        if lin is not None and lin.step_count == self.step_count and lin.time == self.time:
             self._linearisation = lin
 
     # -- one implicit step -------------------------------------------------------------
@@ -918,7 +935,8 @@ class BilaminarRay:
         guess = self._linear_guess(dt, root, offset, np.asarray(load, dtype=float))
         # from the linearisation's guess, Newton keeps its tangent's factors (a chord
         # iteration: the load, and so the tangent, differ little; same tolerance)
-        factors = None if guess is None or self._linearisation is None else self._linearisation[7:9]
+        lin = self._linearisation
+        factors = None if guess is None or lin is None else (lin.lu, lin.piv)
         theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False, guess, factors)
         self._set(
             theta,
@@ -965,9 +983,9 @@ class BilaminarRay:
                                                      lu, piv)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
-        self._linearisation = self._last_mobility = (
-            dt, root, offset, int(self.step_count), theta, angles_per_load, np.array(load_ref, dtype=float),
-            lu, piv, self.time)
+        self._linearisation = self._last_mobility = _Linearisation(
+            dt, root, offset, int(self.step_count), self.time, theta, angles_per_load,
+            np.array(load_ref, dtype=float), lu, piv)
         _, velocities, _ = self._kinematics(theta, omega, np.zeros_like(theta), root)
         u_free = velocities - (coupling @ np.asarray(load_ref, dtype=float).ravel()).reshape(-1, 2)
         return u_free, coupling
@@ -1102,10 +1120,10 @@ class BilaminarRay:
     def _linear_guess(self, dt: float, root: RootState, offset: float, load: np.ndarray) -> np.ndarray | None:
         """Angle increment predicted by the last :meth:`mobility` for this very step, or None."""
         lin = self._linearisation
-        if lin is None or lin[0] != dt or lin[1] is not root or lin[2] != offset or lin[3] != self.step_count:
+        if (lin is None or lin.dt != dt or lin.root is not root or lin.offset != offset
+                or lin.step_count != self.step_count):
             return None
-        _, _, _, _, theta, angles_per_load, load_ref, _, _, _ = lin
-        return theta - self.angles + angles_per_load @ (load - load_ref).ravel()
+        return lin.angles - self.angles + lin.angles_per_load @ (load - lin.load).ravel()
 
     def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_factors: bool,
                     guess: np.ndarray | None = None, factors: tuple | None = None):
@@ -1137,7 +1155,7 @@ class BilaminarRay:
                 f"Newton correction of the element angles |dtheta|={norm:.3g} rad after "
                 f"{iterations} iterations (tol {self.newton_tol:g})"
             )
-        return theta, omega, acc, aux, (lu, piv) if want_factors and factors is None else None
+        return theta, omega, acc, aux, ((lu, piv) if want_factors and factors is None else None)
 
     def _kinematics(self, theta, omega, acc, root: RootState):
         return _node_kinematics(
