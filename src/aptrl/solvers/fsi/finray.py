@@ -134,6 +134,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -282,11 +283,11 @@ class RayState:
     reactions: RootReactions
 
 
-@dataclass(frozen=True, eq=False)
-class _Linearisation:
+class _Linearisation(NamedTuple):
     """What :meth:`BilaminarRay.mobility` found for one step: the step it was made for (``dt``,
     ``root``, ``offset``, from ``step_count`` at ``time``), the angles at its end under
-    ``load``, their change per unit load, and the LU factors of the tangent there."""
+    ``load``, their change per unit load, and the LU factors of the tangent there. (A named
+    tuple: built once a step, a frozen dataclass costs several times as much.)"""
 
     dt: float
     root: RootState
