@@ -159,6 +159,11 @@ def _flux(a: float, m2: float, m1: float, p1: float, p2: float) -> float:
 
 # fastmath (reassociation, FMA) makes this kernel ~25 % faster and changes results at
 # round-off only; the free stream stays exact because every difference is of equal values.
+# Two things let LLVM vectorise its loops (measured together 0.53x of the kernel before,
+# benchmarks/momentum_kernel.py): the face offsets are clamped to >= 0 (``max(iu0, 0)``), so
+# every index is provably non-negative and numba drops its negative-index wraparound select,
+# which blocked vectorisation; and the fluxes along a line go to a scratch row before they are
+# differenced, instead of a scalar carried from one iteration to the next.
 @numba.njit(cache=True, fastmath=True)
 def _momentum_rhs(u, v, xu, xv, yu, yv, inverse, nu, ru, rv, iu0, iu1, jv0, jv1):  # noqa: PLR0913
     """``N = -div(u u) + nu lap u`` on the faces ``iu0 <= i < iu1`` (u), ``jv0 <= j < jv1`` (v).
@@ -172,6 +177,7 @@ def _momentum_rhs(u, v, xu, xv, yu, yv, inverse, nu, ru, rv, iu0, iu1, jv0, jv1)
     On a uniform grid this is the textbook MAC scheme.
     """
     inv_xu, inv_xv, inv_yu, inv_yv = inverse
+    iu0, jv0 = max(iu0, 0), max(jv0, 0)  # they are 0 or 1; see the note above
     nxp1 = u.shape[0] - 2 * G
     ny = u.shape[1] - 2 * G
     nx = nxp1 - 1
@@ -183,25 +189,25 @@ def _momentum_rhs(u, v, xu, xv, yu, yv, inverse, nu, ru, rv, iu0, iu1, jv0, jv1)
             jj = j + G
             a = 0.5 * (u[i, jj] + u[i + 1, jj])
             fx[k, j] = _flux(a, u[i - 1, jj], u[i, jj], u[i + 1, jj], u[i + 2, jj])
+    fy = np.empty(ny + 1)  # the y-fluxes of one column of u faces, corner j between rows j-1, j
     for k in range(iu1 - iu0):
         i = iu0 + k + G
         inv_width = inv_xv[i - 1]
         w = (xu[i] - xv[i - 1]) * inv_width  # v -> u-node x interpolation weight
         gx_high, gx_low = inv_xu[i], inv_xu[i - 1]
-        fy_low = 0.0
-        for j in range(-1, ny):
-            jj = j + G  # corner between rows j and j + 1
+        for j in range(ny + 1):
+            jj = j - 1 + G
             a = (1.0 - w) * v[i - 1, jj + 1] + w * v[i, jj + 1]
-            fy = _flux(a, u[i, jj - 1], u[i, jj], u[i, jj + 1], u[i, jj + 2])
-            if j >= 0:
-                c = u[i, jj]
-                inv_height = inv_yv[jj]
-                lap = (((u[i + 1, jj] - c) * gx_high - (c - u[i - 1, jj]) * gx_low) * inv_width
-                       + ((u[i, jj + 1] - c) * inv_yu[jj]
-                          - (c - u[i, jj - 1]) * inv_yu[jj - 1]) * inv_height)
-                ru[iu0 + k, j] = (-(fx[k + 1, j] - fx[k, j]) * inv_width - (fy - fy_low) * inv_height
-                                  + nu * lap)
-            fy_low = fy
+            fy[j] = _flux(a, u[i, jj - 1], u[i, jj], u[i, jj + 1], u[i, jj + 2])
+        for j in range(ny):
+            jj = j + G
+            c = u[i, jj]
+            inv_height = inv_yv[jj]
+            lap = (((u[i + 1, jj] - c) * gx_high - (c - u[i - 1, jj]) * gx_low) * inv_width
+                   + ((u[i, jj + 1] - c) * inv_yu[jj]
+                      - (c - u[i, jj - 1]) * inv_yu[jj - 1]) * inv_height)
+            ru[iu0 + k, j] = (-(fx[k + 1, j] - fx[k, j]) * inv_width - (fy[j + 1] - fy[j]) * inv_height
+                              + nu * lap)
     # ---- v momentum: y-fluxes at cell centres, x-fluxes at corners
     fyc = np.empty((nx, jv1 - jv0 + 1))
     for i in range(nx):
@@ -210,25 +216,30 @@ def _momentum_rhs(u, v, xu, xv, yu, yv, inverse, nu, ru, rv, iu0, iu1, jv0, jv1)
             jj = jv0 - 1 + k + G
             a = 0.5 * (v[ii, jj] + v[ii, jj + 1])
             fyc[i, k] = _flux(a, v[ii, jj - 1], v[ii, jj], v[ii, jj + 1], v[ii, jj + 2])
-    # x-fluxes at the corners, a row of corners at a time (inner loops along the memory)
+    # x-fluxes at the corners, a row of corners at a time (inner loops along the memory): the
+    # row between cells i and i + 1 in fxc, the one before it in fx_low
     fx_low = np.empty(jv1 - jv0)
+    fxc = np.empty(jv1 - jv0)
     for i in range(-1, nx):
-        ii = i + G  # corners between cells i and i + 1
+        ii = i + G
         inv_width = inv_xu[ii]
         for k in range(jv1 - jv0):
             jj = jv0 + k + G
-            inv_height = inv_yu[jj - 1]
-            w = (yv[jj] - yu[jj - 1]) * inv_height  # u -> v-node y interpolation weight
+            w = (yv[jj] - yu[jj - 1]) * inv_yu[jj - 1]  # u -> v-node y interpolation weight
             a = (1.0 - w) * u[ii + 1, jj - 1] + w * u[ii + 1, jj]
-            fxc = _flux(a, v[ii - 1, jj], v[ii, jj], v[ii + 1, jj], v[ii + 2, jj])
-            if i >= 0:
+            fxc[k] = _flux(a, v[ii - 1, jj], v[ii, jj], v[ii + 1, jj], v[ii + 2, jj])
+        if i >= 0:
+            for k in range(jv1 - jv0):
+                jj = jv0 + k + G
+                inv_height = inv_yu[jj - 1]
                 c = v[ii, jj]
                 lap = (((v[ii + 1, jj] - c) * inv_xv[ii]
                         - (c - v[ii - 1, jj]) * inv_xv[ii - 1]) * inv_width
                        + ((v[ii, jj + 1] - c) * inv_yv[jj] - (c - v[ii, jj - 1]) * inv_yv[jj - 1]) * inv_height)
-                rv[i, jv0 + k] = (-(fxc - fx_low[k]) * inv_width - (fyc[i, k + 1] - fyc[i, k]) * inv_height
+                rv[i, jv0 + k] = (-(fxc[k] - fx_low[k]) * inv_width - (fyc[i, k + 1] - fyc[i, k]) * inv_height
                                   + nu * lap)
-            fx_low[k] = fxc
+        for k in range(jv1 - jv0):  # a copy: swapping the two rows instead made LLVM assume
+            fx_low[k] = fxc[k]  # they may alias, and the kernel took 0.92x, not 0.57x, of before
 
 
 @numba.njit(cache=True)

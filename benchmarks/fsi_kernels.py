@@ -1,0 +1,110 @@
+"""Paired A/B of single compiled kernels of the fin-ray solver: this checkout's kernel against the
+same kernel at a commit, on the same arguments, in alternating blocks of calls (issue 12).
+
+    python benchmarks/fsi_kernels.py --base COMMIT        # ~30 s
+
+A whole step (``benchmarks/fsi_paired.py``) says what a change is worth; this says which kernel
+it came from, and whether the kernel's output moved (bit-identical, or by how much). The
+arguments are taken from a simulation of the best-thrust sinusoid after ``--warm-up`` steps
+(the checkout's solver), so branches and data are those of a real step. The base commit's
+``src/aptrl`` is imported as ``aptrl_base`` (:func:`fsi_paired.base_package`).
+
+Writes ``benchmarks/results/fsi_kernels.json`` (``--out`` another name).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"  # one core, as an env worker runs
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from aptrl.machine import cpu_summary  # noqa: E402
+from aptrl.provenance import git_commit  # noqa: E402
+from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation  # noqa: E402
+from fsi_paired import base_package  # noqa: E402  (benchmarks/ is this script's path)
+from fsi_step import CASES, RESULTS  # noqa: E402
+
+
+def momentum_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], list[np.ndarray]]:
+    """``fluid._momentum_rhs`` of ``module`` on the simulation's (ghost-filled) flow."""
+    fl = sim.fluid
+    u, v = fl.state.u.copy(), fl.state.v.copy()
+    fl.fill_ghosts(u, v)
+    nx, ny = fl.grid.shape
+    out = [np.zeros((nx + 1, ny)), np.zeros((nx, ny + 1))]
+
+    def call() -> None:
+        module._momentum_rhs(u, v, fl.xu, fl.xv, fl.yu, fl.yv, fl._inverse_spacings, fl.nu,
+                             out[0], out[1], *fl._iu, *fl._jv)
+    return call, out
+
+
+#: name -> (module path under the package, builder of the call and its outputs)
+KERNELS = {"momentum_rhs": ("solvers.fsi.fluid", momentum_call)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--base", required=True, help="the commit whose kernels are side A")
+    parser.add_argument("--rounds", type=int, default=15, help="alternating blocks per side")
+    parser.add_argument("--calls", type=int, default=200, help="calls per block")
+    parser.add_argument("--warm-up", type=int, default=300, help="steps of the simulation first")
+    parser.add_argument("--out", default="fsi_kernels.json", help="file name under benchmarks/results")
+    args = parser.parse_args()
+    if args.rounds < 2 or args.calls < 1 or args.warm_up < 0:
+        parser.error("--rounds must be >= 2, --calls >= 1 and --warm-up >= 0")
+    epsilon0, phase_deg = CASES["best_thrust"]
+    phase = float(np.radians(phase_deg))
+    config = FinRayConfig()
+    sim = FinRaySimulation(config, epsilon0 * float(np.sin(phase)))
+    for k in range(1, args.warm_up + 1):
+        sim.step(epsilon0 * float(np.sin(2 * np.pi * config.motion.frequency * k * config.dt + phase)))
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="fsi-kernels-") as tmp:
+        sys.path.insert(0, str(base_package(args.base, Path(tmp))))
+        for name, (module_path, build) in KERNELS.items():
+            checkout = importlib.import_module(f"aptrl.{module_path}")
+            base = importlib.import_module(f"aptrl_base.{module_path}")
+            (call_a, out_a), (call_b, out_b) = build(base, sim), build(checkout, sim)
+            call_a(), call_b()  # compile (or load from the cache) before timing
+            scale = max(float(np.max(np.abs(a))) for a in out_a)
+            difference = max(float(np.max(np.abs(a - b))) for a, b in zip(out_a, out_b, strict=True))
+            times: dict[str, list[float]] = {"base": [], "checkout": []}
+            for r in range(args.rounds):
+                order = (("base", call_a), ("checkout", call_b))
+                for side, call in order if r % 2 == 0 else order[::-1]:
+                    start = time.perf_counter()
+                    for _ in range(args.calls):
+                        call()
+                    times[side].append((time.perf_counter() - start) / args.calls)
+            ratios = np.array(times["checkout"]) / np.array(times["base"])
+            results[name] = {
+                "base_us": 1e6 * float(np.median(times["base"])),
+                "checkout_us": 1e6 * float(np.median(times["checkout"])),
+                "ratio_median": float(np.median(ratios)), "ratio_min": float(ratios.min()),
+                "ratio_max": float(ratios.max()),
+                "bit_identical": all(np.array_equal(a, b) for a, b in zip(out_a, out_b, strict=True)),
+                "max_relative_difference": difference / scale if scale > 0 else difference,
+            }
+            print(name, json.dumps(results[name]), flush=True)
+    record = {"cpu": cpu_summary(), "commit": git_commit(), "base": args.base, "rounds": args.rounds,
+              "calls": args.calls, "warm_up_steps": args.warm_up, "kernels": results}
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / args.out).write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote {RESULTS / args.out}")
+
+
+if __name__ == "__main__":
+    main()
