@@ -51,8 +51,61 @@ def momentum_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], li
     return call, out
 
 
+def _markers(sim: FinRaySimulation):
+    from aptrl.solvers.fsi.ib import Markers
+    return Markers.build(sim.grid, sim.ray.positions, sim.ray.weights)
+
+
+def lattice_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], list[np.ndarray]]:
+    """``ib._lattice_matrix`` of ``module`` for the ray's points now (the coupling matrix)."""
+    markers, green = _markers(sim), sim.coupling._green
+    out = [np.zeros(0)]
+
+    def call() -> None:
+        out[0] = module._lattice_matrix(markers.first, markers.kernel, markers.weights,
+                                        green.responses, green.centre, 1.0)
+    return call, out
+
+
+def gather_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], list[np.ndarray]]:
+    """``ib._gather`` then ``ib._gather_gradient`` of ``module`` (``J (u - G phi)`` at the points,
+    the coupling's test of every correction) on the flow and a potential on the ray's box."""
+    markers, fl = _markers(sim), sim.fluid
+    xs, ys = markers.box
+    phi = np.ascontiguousarray(fl.state.phi[xs, ys])
+    out = [np.zeros((markers.size, 2))]
+
+    def call() -> None:
+        module._gather(fl.state.u, fl.state.v, markers.first, markers.kernel, out[0])
+        module._gather_gradient(phi, xs.start, ys.start, fl.inv_cx, fl.inv_cy, markers.first,
+                                markers.kernel, out[0])
+    return call, out
+
+
+def spread_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], list[np.ndarray]]:
+    """``ib._spread_on_patch`` of ``module`` (a correction's force onto the flow and its
+    divergence on the box) on copies of the flow, fresh each call."""
+    markers, fl = _markers(sim), sim.fluid
+    (ux, uy), (vx, vy), first = markers.patch
+    xs, ys = markers.box
+    force = np.random.default_rng(1).standard_normal((markers.size, 2))
+    scale = markers.weights * 1e-3
+    u, v = fl.state.u.copy(), fl.state.v.copy()
+    out = [np.zeros(0), u, v]
+
+    def call() -> None:
+        out[0] = module._spread_on_patch(
+            force, scale, first, markers.kernel, u, v, ux.start, uy.start, ux.stop - ux.start,
+            uy.stop - uy.start, vx.start, vy.start, vx.stop - vx.start, vy.stop - vy.start,
+            fl.inv_dx, fl.inv_dy, xs.start, ys.start, xs.stop - xs.start, ys.stop - ys.start)
+    return call, out
+
+
 #: name -> (module path under the package, builder of the call and its outputs)
-KERNELS = {"momentum_rhs": ("solvers.fsi.fluid", momentum_call)}
+KERNELS = {"momentum_rhs": ("solvers.fsi.fluid", momentum_call),
+           "lattice_matrix": ("solvers.fsi.ib", lattice_call),
+           "gather_projected": ("solvers.fsi.ib", gather_call),
+           "spread_on_patch": ("solvers.fsi.ib", spread_call)}
 
 
 def main() -> None:

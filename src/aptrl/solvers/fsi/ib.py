@@ -203,7 +203,9 @@ def _gather(u, v, first, kernel, out):
     for k in range(first.shape[0]):
         for c in range(2):
             field = u if c == 0 else v
-            i0, j0 = first[k, c, 0] + G, first[k, c, 1] + G
+            # >= 0 for points in the domain; clamped so that numba drops its negative-index
+            # wraparound (the note above fluid._momentum_rhs)
+            i0, j0 = max(first[k, c, 0] + G, 0), max(first[k, c, 1] + G, 0)
             total = 0.0
             for a in range(3):
                 row = 0.0
@@ -219,7 +221,7 @@ def _scatter(force, scale, first, kernel, u, v):
     for k in range(first.shape[0]):
         for c in range(2):
             field = u if c == 0 else v
-            i0, j0 = first[k, c, 0] + G, first[k, c, 1] + G
+            i0, j0 = max(first[k, c, 0] + G, 0), max(first[k, c, 1] + G, 0)  # see _gather
             f = scale[k] * force[k, c]
             for a in range(3):
                 fa = f * kernel[k, c, 0, a]
@@ -231,23 +233,27 @@ def _scatter(force, scale, first, kernel, u, v):
 def _gather_gradient(phi, i0, j0, inv_cx, inv_cy, first, kernel, out):
     """``out[k] -= J G phi`` at point ``k``, from ``phi`` given on the cell box whose first
     cell is ``(i0, j0)``; ``inv_c*[f]`` is 1 / the centre distance across face ``f``."""
+    # the indices into the box (p, q) and the grid (i, j) are >= 0 for points inside the box
+    # and the domain; clamped as in _gather
     for k in range(first.shape[0]):
         total = 0.0  # u nodes: faces i (cells i - 1, i) by cells j
         for a in range(3):
-            i = first[k, 0, 0] + a
+            i = max(first[k, 0, 0] + a, 0)
+            p = max(i - 1 - i0, 0)  # the cell before face i, in the box
             row = 0.0
             for b in range(3):
-                j = first[k, 0, 1] + b
-                row += kernel[k, 0, 1, b] * (phi[i - i0, j - j0] - phi[i - 1 - i0, j - j0])
+                q = max(first[k, 0, 1] + b - j0, 0)
+                row += kernel[k, 0, 1, b] * (phi[p + 1, q] - phi[p, q])
             total += kernel[k, 0, 0, a] * inv_cx[i] * row
         out[k, 0] -= total
         total = 0.0  # v nodes: cells i by faces j (cells j - 1, j)
         for a in range(3):
-            i = first[k, 1, 0] + a
+            p = max(first[k, 1, 0] + a - i0, 0)
             row = 0.0
             for b in range(3):
-                j = first[k, 1, 1] + b
-                row += kernel[k, 1, 1, b] * inv_cy[j] * (phi[i - i0, j - j0] - phi[i - i0, j - 1 - j0])
+                j = max(first[k, 1, 1] + b, 0)
+                q = max(j - 1 - j0, 0)  # the cell below face j, in the box
+                row += kernel[k, 1, 1, b] * inv_cy[j] * (phi[p, q + 1] - phi[p, q])
             total += kernel[k, 1, 0, a] * row
         out[k, 1] -= total
 
@@ -258,6 +264,7 @@ def _spread_on_patch(force, scale, first, kernel, u, v, ui, uj, nui, nuj, vi, vj
     """:meth:`Markers.spread_into_patch`: the force spread on patch-sized zero fields (patch
     of ``u`` at ``ui, uj`` of size ``nui x nuj``, likewise ``v``), their divergence on the
     box of ``nbi x nbj`` cells at ``bi, bj`` (returned), and the fields added into ``u, v``."""
+    ui, uj, vi, vj = max(ui, 0), max(uj, 0), max(vi, 0), max(vj, 0)  # as in _gather
     du = np.zeros((nui, nuj))
     dv = np.zeros((nvi, nvj))
     _scatter(force, scale, first, kernel, du, dv)
@@ -433,8 +440,10 @@ def _lattice_matrix(first, kernel, weights, responses, centre, scale):
                           kx1 * lx0 + kx2 * lx1, kx2 * lx0)
                     py = (ky0 * ly2, ky0 * ly1 + ky1 * ly2, ky0 * ly0 + ky1 * ly1 + ky2 * ly2,
                           ky1 * ly0 + ky2 * ly1, ky2 * ly0)
-                    si = fi - first[l, d, 0]
-                    sj = fj - first[l, d, 1]
+                    # >= 0 for points in the domain (responses are padded for every offset);
+                    # clamped so that numba drops its negative-index wraparound on R
+                    si = max(fi - first[l, d, 0], 0)
+                    sj = max(fj - first[l, d, 1], 0)
                     total = 0.0
                     for p in range(5):
                         row = 0.0
