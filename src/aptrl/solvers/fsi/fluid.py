@@ -284,6 +284,15 @@ def _advanced(start, rhs, previous, dt, c_new, c_old):
 
 
 @numba.njit(cache=True)
+def _convect_outlet(us, u, courant):  # pragma: no cover
+    """The outlet face of ghosted ``us`` from ``u``: ``d u/d t + U_c d u/d x = 0``, upwind, with
+    ``courant = dt U_c / dx`` (the last face spacing); one compiled pass for a column."""
+    i = max(us.shape[0] - G - 1, 1)
+    for j in range(G, us.shape[1] - G):
+        us[i, j] = u[i, j] - courant * (u[i, j] - u[i - 1, j])
+
+
+@numba.njit(cache=True)
 def _divergence(u, v, inv_dx, inv_dy, out):
     """``out = D u`` over the cells of ghosted ``u``, ``v``; ``inv_d*`` are 1 / cell widths."""
     nx, ny = out.shape
@@ -435,6 +444,7 @@ class FluidSolver:
         #: 1 / the distance between the centres either side of each x / y face (ends unused)
         self.inv_cx = np.r_[0.0, 1.0 / np.diff(grid.xc), 0.0]
         self.inv_cy = np.r_[0.0, 1.0 / np.diff(grid.yc), 0.0]
+        self._outlet_gap = float(grid.xf[-1] - grid.xc[-1])  # last centre to the outlet face
         px, py = self.bc.x[0] == "periodic", self.bc.y[0] == "periodic"
         # faces advanced by the momentum equation (the others are boundary data)
         self._iu = (0, nx) if px else (1, nx)
@@ -568,9 +578,7 @@ class FluidSolver:
             vs[:, G + ny] = vs[:, G]
         if self.bc.x[1] == "outlet":
             speed = self.bc.velocity[0] if self.bc.outflow_speed is None else self.bc.outflow_speed
-            i = us.shape[0] - G - 1
-            gradient = (s.u[i, G:-G] - s.u[i - 1, G:-G]) / (self.xu[i] - self.xu[i - 1])
-            us[i, G:-G] = s.u[i, G:-G] - dt * speed * gradient
+            _convect_outlet(us, s.u, dt * speed / (self.xu[-G - 1] - self.xu[-G - 2]))
         return us, vs
 
     def divergence(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -623,7 +631,7 @@ class FluidSolver:
             ui[..., nx, :] -= wrap
         if self.bc.x[1] == "outlet":
             # phi = 0 on the outlet face, half a cell beyond the last centre
-            ui[..., nx, :] += phi[..., -1, :] / (self.grid.xf[-1] - self.grid.xc[-1])
+            ui[..., nx, :] += phi[..., -1, :] / self._outlet_gap
         if self.bc.y[0] == "periodic":
             wrap = (phi[..., :, 0] - phi[..., :, -1]) / (self.yu[G] - self.yu[G - 1])
             vi[..., :, 0] -= wrap

@@ -78,6 +78,7 @@ shared cores was measured 3-10x slower.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -482,8 +483,8 @@ class FinRaySimulation:
         fluid.finish_step(result.u, result.v, result.phi, dt)
         self._check(slip, result, dt)
         self._previous_load, self._load = self._load, -result.force
-        ds, velocities = ray.weights[:, None], ray.velocities
-        return (float(np.sum(ds[:, 0] * result.force[:, 0])), float(np.sum(ds * result.force * velocities)),
+        force, ds = result.force, ray.weights  # thrust sum ds F_x, power sum ds F . U (two dots)
+        return (float(ds @ force[:, 0]), float(ds @ (force * ray.velocities).sum(axis=1)),
                 passes, slip, result.iterations)
 
     def _couple(self, u_star: np.ndarray, v_star: np.ndarray, markers: Markers, root,
@@ -548,7 +549,8 @@ class FinRaySimulation:
         c = self.config
         cfl = self.fluid.cfl(dt)
         self._cfl = cfl * c.dt / dt  # at the nominal step: decides the next step's sub-steps
-        if not (np.isfinite(cfl) and np.all(np.isfinite(result.force))):
+        # a sum is finite only if every entry is (an overflow, also a blow-up, makes it inf)
+        if not (math.isfinite(cfl) and math.isfinite(float(result.force.sum()))):
             raise SimulationDiverged(self.step_index, "nan")
         bound = self._cfl_bound(dt, c.max_cfl)
         if not cfl <= bound:
