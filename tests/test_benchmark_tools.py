@@ -41,3 +41,31 @@ def test_fsi_paired_imports_the_base_commit_under_its_own_name() -> None:
     out = subprocess.run([sys.executable, "-c", _CHECK], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("ok")
+
+
+_KERNELS = """
+import sys
+sys.path.insert(0, "benchmarks")
+import numpy as np
+import fsi_kernels
+import aptrl.solvers.fsi.fluid, aptrl.solvers.fsi.ib
+from aptrl.solvers.fsi.simulation import FinRaySimulation
+sim = FinRaySimulation(fsi_kernels.FinRayConfig(), 0.003)
+for k in range(5):
+    sim.step(0.003)
+for name, (path, build) in fsi_kernels.KERNELS.items():
+    module = sys.modules["aptrl." + path]
+    (a, out_a), (b, out_b) = build(module, sim), build(module, sim)
+    a(), b()
+    assert all(np.array_equal(x, y) for x, y in zip(out_a, out_b, strict=True)), name
+    assert any(np.any(x != 0) for x in out_a[:1]), f"{name}: the kernel wrote nothing"
+print("ok")
+"""
+
+
+def test_fsi_kernels_calls_every_kernel_on_a_real_step() -> None:
+    # an A/A run of each kernel on the checkout: the builders wire real arguments, the kernel
+    # writes its output, and two builds of one side agree (so an A/B difference is the code's)
+    out = subprocess.run([sys.executable, "-c", _KERNELS], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("ok")
