@@ -101,8 +101,19 @@ def spread_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], list
     return call, out
 
 
+def courant_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], list[np.ndarray]]:
+    """``fluid._courant_rate_or_nan`` of ``module`` (the step's CFL and blow-up check)."""
+    fl = sim.fluid
+    out = [np.zeros(1)]
+
+    def call() -> None:
+        out[0][0] = module._courant_rate_or_nan(fl.state.u, fl.state.v, fl._inv_dx, fl._inv_dy)
+    return call, out
+
+
 #: name -> (module path under the package, builder of the call and its outputs)
 KERNELS = {"momentum_rhs": ("solvers.fsi.fluid", momentum_call),
+           "courant_rate": ("solvers.fsi.fluid", courant_call),
            "lattice_matrix": ("solvers.fsi.ib", lattice_call),
            "gather_projected": ("solvers.fsi.ib", gather_call),
            "spread_on_patch": ("solvers.fsi.ib", spread_call)}

@@ -310,13 +310,16 @@ def _courant_rate(u, v, inv_dx, inv_dy):
     :meth:`FluidSolver.cfl` checks for NaN separately.
     """
     nx, ny = inv_dx.size, inv_dy.size
-    rate = 0.0
+    # the largest rate of each column j over the rows i, so the inner loop is elementwise (SIMD)
+    # rather than one scalar maximum carried through it; max is exact, so the result is too
+    column = np.zeros(ny)
     for i in range(nx):
+        w = inv_dx[i]
         for j in range(ny):
-            a = max(abs(u[i + G, j + G]), abs(u[i + G + 1, j + G])) * inv_dx[i]
+            a = max(abs(u[i + G, j + G]), abs(u[i + G + 1, j + G])) * w
             b = max(abs(v[i + G, j + G]), abs(v[i + G, j + G + 1])) * inv_dy[j]
-            rate = max(rate, a + b)
-    return rate
+            column[j] = max(column[j], a + b)
+    return column.max() if ny else 0.0
 
 
 @numba.njit(cache=True, fastmath={"contract", "reassoc"})  # not nnan/ninf: a NaN or inf must survive
