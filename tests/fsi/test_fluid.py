@@ -186,3 +186,35 @@ def test_cfl_is_nan_for_a_non_finite_face_anywhere(bad):
         assert np.isnan(fluid.cfl()), index
         array[index] = kept
     assert np.isfinite(fluid.cfl())
+
+
+def test_courant_rate_is_the_largest_cell_rate():
+    """The compiled CFL rate (a column-wise maximum, for SIMD) is numpy's cell-by-cell maximum of
+    max|u faces|/dx + max|v faces|/dy (to round-off: the kernel multiplies by 1/dx)."""
+    from aptrl.solvers.fsi.fluid import G, _courant_rate
+
+    fluid = _random_channel_fluid(3, grid_name="stretched")
+    u, v = fluid.u, fluid.v  # physical faces
+    dx, dy = fluid.grid.dx, fluid.grid.dy
+    cells = (np.maximum(np.abs(u[:-1]), np.abs(u[1:])) / dx[:, None]
+             + np.maximum(np.abs(v[:, :-1]), np.abs(v[:, 1:])) / dy[None, :])
+    s = fluid.state
+    assert _courant_rate(s.u, s.v, fluid._inv_dx, fluid._inv_dy) == pytest.approx(cells.max(), rel=1e-15)
+    assert s.u.shape[0] == u.shape[0] + 2 * G  # the kernel reads the ghosted arrays
+
+
+def test_outlet_face_is_convected_upwind():
+    """The outlet face of the prediction obeys d u/d t + U_c d u/d x = 0, first-order upwind over
+    the last face spacing (one compiled pass)."""
+    from aptrl.solvers.fsi.fluid import G
+
+    fluid = _random_channel_fluid(4, grid_name="stretched")
+    s = fluid.state
+    u0 = s.u.copy()
+    dt = fluid.dt
+    us, _ = fluid.predict(dt)
+    i = us.shape[0] - G - 1
+    speed = fluid.bc.velocity[0] if fluid.bc.outflow_speed is None else fluid.bc.outflow_speed
+    expected = u0[i, G:-G] - dt * speed * (u0[i, G:-G] - u0[i - 1, G:-G]) / (fluid.xu[i] - fluid.xu[i - 1])
+    assert fluid.bc.x[1] == "outlet"
+    np.testing.assert_allclose(us[i, G:-G], expected, rtol=0, atol=1e-15)
