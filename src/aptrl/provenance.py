@@ -16,16 +16,24 @@ import aptrl
 from aptrl.machine import cpu_summary
 from aptrl.solvers import revisions
 
+#: Outputs the project itself writes into its tree (benchmark figures, published runs): a change
+#: there does not make the code that produced the next result differ from its commit.
+OUTPUT_PATHS = ("benchmarks/results", "docs/results")
 
-def git_commit() -> str:
-    """The commit of the aptrl source tree, or ``unknown`` outside a git checkout."""
-    src = Path(aptrl.__file__).resolve().parent
+
+def git_commit(where: Path | None = None) -> str:
+    """The commit of the aptrl source tree (or of the checkout holding ``where``), with
+    ``-dirty`` if a tracked file differs from it outside :data:`OUTPUT_PATHS`, or ``unknown``
+    outside a git checkout."""
+    src = Path(aptrl.__file__).resolve().parent if where is None else Path(where)
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=src, capture_output=True, text=True, timeout=5, check=True
         ).stdout.strip()
+        excluded = [f":(top,exclude){path}" for path in OUTPUT_PATHS]
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=src, capture_output=True, text=True, timeout=5
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", *excluded], cwd=src,
+            capture_output=True, text=True, timeout=5
         ).stdout.strip()
         return out + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
