@@ -4,6 +4,7 @@ cost of each phase of a step, the accuracy against the solver before the speed-u
     python benchmarks/fsi_step.py                 # all of it (~3 min on a quiet 2-core machine)
     python benchmarks/fsi_step.py --no-accuracy   # timing only (~1 min)
     python benchmarks/fsi_step.py --grids         # also: cost and thrust at 32/48/64 cells per L
+    python benchmarks/fsi_step.py --repeats 3     # every episode three times, in rounds
 
 Timing (CPU time of this process, one thread; the machine is shared, so the load average
 is recorded before and after, and every ratio is measured within the run):
@@ -18,7 +19,12 @@ is recorded before and after, and every ratio is measured within the run):
   ~1 us each.
 * ``reference``: with ``--reference COMMIT`` (default: ``80ebbe2``, the solver before
   issue 12) the same step loop of that commit's solver, run from ``git archive`` in a
-  child process in this run, for a speed-up measured under the same load.
+  child process in this run, for a speed-up measured under the same load; with
+  ``--repeats`` above 1 once more after the episodes (``reference_step_after``), which shows
+  how far the machine's speed drifted during the run.
+* ``--repeats N``: the episodes in N rounds (every case once a round); an episode's
+  ``cpu_s`` is then the median of its N runs (the target is judged on it), ``cpu_s_min``
+  the fastest and ``cpu_s_runs`` all of them.
 
 Accuracy (``--no-accuracy`` skips it): first-cycle mean thrust and power of the sinusoid
 0.004 sin(2 pi f t) from the impulsive start (band 1 %), and the four-cycle totals of the
@@ -192,6 +198,17 @@ def episode(case: tuple[float, float]) -> dict:
             "sub_steps": substeps[0], "total_thrust": thrust, "total_power": power}
 
 
+def combine_rounds(runs: list[dict]) -> dict:
+    """One case's episode over the rounds: the first run's record with ``cpu_s`` and ``wall_s``
+    the medians, ``cpu_s_min`` the fastest and ``cpu_s_runs`` every run (the physics is the
+    same in every round: the runs are deterministic)."""
+    out = dict(runs[0])
+    cpu = [r["cpu_s"] for r in runs]
+    out["cpu_s"], out["wall_s"] = float(np.median(cpu)), float(np.median([r["wall_s"] for r in runs]))
+    out["cpu_s_min"], out["cpu_s_runs"] = min(cpu), cpu
+    return out
+
+
 def last_evaluation(run_dir: Path) -> tuple | None:
     """``(run, index, episodes)`` of the last evaluation of a FinRay-v0 run folder (its test
     episodes, ``aptrl.analysis.runs.load_episodes``); None without the folder or episodes."""
@@ -356,7 +373,12 @@ def main() -> None:
     parser.add_argument("--grids", action="store_true", help="cost and thrust at 32/48/64 cells per L")
     parser.add_argument("--policy-run", default=str(REPO / "docs" / "results" / "p13-thrust-s0"),
                         help="a FinRay-v0 run folder whose last test episode from rest is replayed and timed")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="rounds of all the episodes (cpu_s: the median; cpu_s_min: the fastest); "
+                             "with more than one, the reference is timed again after them")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     # compile (and cache) the numba kernels in a child first, so no compilation is timed
     warm = ("from aptrl.solvers.fsi.simulation import FinRaySimulation; s = FinRaySimulation(); "
             "[s.step(0.0) for _ in range(3)]")
@@ -376,15 +398,22 @@ def main() -> None:
             result["speedup_per_step"] = ref["step_cpu_ms"] / result["step"]["step_cpu_ms"]
             result["speedup_per_step_min"] = ref["step_cpu_ms_min"] / result["step"]["step_cpu_ms_min"]
         print(json.dumps(result["reference_step"]), flush=True)
-    result["episodes"] = [episode(CASES[name]) | {"case": name} for name in ("unactuated", "best_thrust")]
-    for split in simulation.SUBSTEP_SPLITS:  # the option, then the default (which the run had)
-        learned = policy_episode(Path(args.policy_run), split)
-        if learned is not None:
-            result["episodes"].append(learned)
+    rounds = []  # each round runs every case once, so a slow spell of the machine hits all of them
+    for _ in range(args.repeats):
+        episodes = [episode(CASES[name]) | {"case": name} for name in ("unactuated", "best_thrust")]
+        for split in simulation.SUBSTEP_SPLITS:  # the option, then the default (which the run had)
+            learned = policy_episode(Path(args.policy_run), split)
+            if learned is not None:
+                episodes.append(learned)
+        rounds.append(episodes)
+    result["episodes"] = [combine_rounds([r[k] for r in rounds]) for k in range(len(rounds[0]))]
     for e in result["episodes"]:
         e["target_s"], e["moonshot_s"] = TARGET_S, MOONSHOT_S
         e["meets_target"], e["meets_moonshot"] = e["cpu_s"] <= TARGET_S, e["cpu_s"] <= MOONSHOT_S
         print(json.dumps(e), flush=True)
+    if args.reference and args.repeats > 1:  # the machine's drift over the episodes
+        result["reference_step_after"] = reference_loop(args.reference, args.steps)
+        print(json.dumps(result["reference_step_after"]), flush=True)
     if not args.no_accuracy:
         result["accuracy"] = accuracy()
         print(json.dumps(result["accuracy"]["checks"], indent=1), flush=True)

@@ -69,3 +69,21 @@ def test_fsi_kernels_calls_every_kernel_on_a_real_step() -> None:
     out = subprocess.run([sys.executable, "-c", _KERNELS], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("ok")
+
+
+_ROUNDS = """
+import sys
+sys.path.insert(0, "benchmarks")
+import fsi_step
+runs = [{"case": "c", "cpu_s": t, "wall_s": t + 0.1, "total_thrust": 1.0} for t in (5.2, 4.8, 6.9)]
+out = fsi_step.combine_rounds(runs)
+assert out["cpu_s"] == 5.2 and out["cpu_s_min"] == 4.8 and out["cpu_s_runs"] == [5.2, 4.8, 6.9], out
+assert abs(out["wall_s"] - 5.3) < 1e-12 and out["total_thrust"] == 1.0 and runs[0]["cpu_s"] == 5.2
+print("ok")
+"""
+
+
+def test_fsi_step_judges_repeated_episodes_on_their_median() -> None:
+    out = subprocess.run([sys.executable, "-c", _ROUNDS], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("ok")
