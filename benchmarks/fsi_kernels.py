@@ -32,9 +32,9 @@ import numpy as np  # noqa: E402
 
 from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.provenance import git_commit  # noqa: E402
-from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation  # noqa: E402
+from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
 from fsi_paired import base_package  # noqa: E402  (benchmarks/ is this script's path)
-from fsi_step import CASES, RESULTS  # noqa: E402
+from fsi_step import RESULTS, case_simulation  # noqa: E402
 
 
 def momentum_call(module, sim: FinRaySimulation) -> tuple[Callable[[], None], list[np.ndarray]]:
@@ -129,12 +129,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.rounds < 2 or args.calls < 1 or args.warm_up < 0:
         parser.error("--rounds must be >= 2, --calls >= 1 and --warm-up >= 0")
-    epsilon0, phase_deg = CASES["best_thrust"]
-    phase = float(np.radians(phase_deg))
-    config = FinRayConfig()
-    sim = FinRaySimulation(config, epsilon0 * float(np.sin(phase)))
-    for k in range(1, args.warm_up + 1):
-        sim.step(epsilon0 * float(np.sin(2 * np.pi * config.motion.frequency * k * config.dt + phase)))
+    sim = case_simulation("best_thrust", args.warm_up)
     results = {}
     with tempfile.TemporaryDirectory(prefix="fsi-kernels-") as tmp:
         sys.path.insert(0, str(base_package(args.base, Path(tmp))))

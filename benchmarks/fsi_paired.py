@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.provenance import git_commit  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
-from fsi_step import CASES, REPO, RESULTS  # noqa: E402  (benchmarks/ is this script's path)
+from fsi_step import CASES, REPO, RESULTS, case_offset  # noqa: E402  (benchmarks/ is this script's path)
 
 _IMPORT = re.compile(r"\b(from|import)\s+aptrl\b")
 
@@ -73,15 +73,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.blocks < 2 or args.block < 1 or args.warm_up < 0:
         parser.error("--blocks must be >= 2, --block >= 1 and --warm-up >= 0")
-    epsilon0, phase_deg = CASES[args.case]  # offset path epsilon0 sin(2 pi f t + phi)
-    phase = float(np.radians(phase_deg))
     with tempfile.TemporaryDirectory(prefix="fsi-paired-") as tmp:
         sys.path.insert(0, str(base_package(args.base, Path(tmp))))
         base_simulation = importlib.import_module("aptrl_base.solvers.fsi.simulation")
         dt = FinRaySimulation().config.dt
 
-        def offset(k: int) -> float:
-            return epsilon0 * float(np.sin(2 * np.pi * 2.0 * k * dt + phase))
+        def offset(k: int) -> float:  # epsilon0 sin(2 pi f t + phi) of the case
+            return case_offset(args.case, k, dt)
 
         sims = {"checkout": FinRaySimulation(epsilon=offset(0)),
                 "base": base_simulation.FinRaySimulation(epsilon=offset(0))}

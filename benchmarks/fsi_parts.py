@@ -39,13 +39,11 @@ from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.provenance import git_commit  # noqa: E402
 from aptrl.solvers.fsi import fluid  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
-from fsi_step import CASES, RESULTS  # noqa: E402  (benchmarks/ is this script's path)
-
-EPSILON0, PHASE = CASES["best_thrust"][0], float(np.radians(CASES["best_thrust"][1]))  # the best-thrust sinusoid
+from fsi_step import RESULTS, case_offset  # noqa: E402  (benchmarks/ is this script's path)
 
 
-def offset(k: int, dt: float) -> float:
-    return EPSILON0 * float(np.sin(2 * np.pi * 2.0 * k * dt + PHASE))
+def offset(k: int, dt: float) -> float:  # the best-thrust sinusoid
+    return case_offset("best_thrust", k, dt)
 
 
 def paired(a, b, blocks: int, repeat: int) -> dict:

@@ -38,21 +38,17 @@ import scipy.sparse as sp  # noqa: E402
 
 from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.provenance import git_commit  # noqa: E402
-from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation  # noqa: E402
-from fsi_step import CASES, RESULTS  # noqa: E402  (benchmarks/ is this script's path)
+from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
+from fsi_step import RESULTS, case_offset, case_simulation  # noqa: E402  (benchmarks/ is this script's path)
 
 
 def potentials(steps: int, warm_up: int) -> tuple[FinRaySimulation, list[np.ndarray]]:
     """The projection potentials of ``steps`` consecutive steps of the best-thrust sinusoid."""
-    epsilon0, phase_deg = CASES["best_thrust"]
-    phase = float(np.radians(phase_deg))
-    config = FinRayConfig()
-    sim = FinRaySimulation(config, epsilon0 * float(np.sin(phase)))
-    out = []
-    for k in range(1, warm_up + steps + 1):
-        sim.step(epsilon0 * float(np.sin(2 * np.pi * config.motion.frequency * k * config.dt + phase)))
-        if k > warm_up:
-            out.append(sim.fluid.state.phi.copy())
+    sim = case_simulation("best_thrust", warm_up)
+    c, out = sim.config, []
+    for k in range(warm_up + 1, warm_up + steps + 1):
+        sim.step(case_offset("best_thrust", k, c.dt, c.motion.frequency))
+        out.append(sim.fluid.state.phi.copy())
     return sim, out
 
 

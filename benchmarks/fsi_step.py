@@ -101,6 +101,21 @@ def sinusoid(t: float, epsilon0: float = 0.004, phi: float = 0.0, f: float = 2.0
     return epsilon0 * float(np.sin(2 * np.pi * f * t + phi))
 
 
+def case_offset(name: str, k: int, dt: float, f: float = 2.0) -> float:
+    """The root offset of the sinusoid ``CASES[name]`` at the end of numerical step ``k`` of ``dt``."""
+    epsilon0, phase_deg = CASES[name]
+    return epsilon0 * float(np.sin(2 * np.pi * f * k * dt + float(np.radians(phase_deg))))
+
+
+def case_simulation(name: str, steps: int) -> FinRaySimulation:
+    """A default simulation of the sinusoid ``CASES[name]`` from rest, ``steps`` steps on."""
+    config = FinRayConfig()
+    sim = FinRaySimulation(config, case_offset(name, 0, config.dt, config.motion.frequency))
+    for k in range(1, steps + 1):
+        sim.step(case_offset(name, k, config.dt, config.motion.frequency))
+    return sim
+
+
 # -- timing -----------------------------------------------------------------------------------
 @contextlib.contextmanager
 def phase_timer(totals: dict[str, float]) -> Iterator[None]:

@@ -49,8 +49,8 @@ sys.path.insert(0, "benchmarks")
 import numpy as np
 import fsi_kernels
 import aptrl.solvers.fsi.fluid, aptrl.solvers.fsi.ib
-from aptrl.solvers.fsi.simulation import FinRaySimulation
-sim = FinRaySimulation(fsi_kernels.FinRayConfig(), 0.003)
+from aptrl.solvers.fsi.simulation import FinRayConfig, FinRaySimulation
+sim = FinRaySimulation(FinRayConfig(), 0.003)
 for k in range(5):
     sim.step(0.003)
 for name, (path, build) in fsi_kernels.KERNELS.items():
