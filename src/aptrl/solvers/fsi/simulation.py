@@ -549,8 +549,10 @@ class FinRaySimulation:
         c = self.config
         cfl = self.fluid.cfl(dt)
         self._cfl = cfl * c.dt / dt  # at the nominal step: decides the next step's sub-steps
-        # a sum is finite only if every entry is (an overflow, also a blow-up, makes it inf)
-        if not (math.isfinite(cfl) and math.isfinite(float(result.force.sum()))):
+        # a sum is finite only if every entry is (an overflow falls through to the exact check,
+        # as in Markers.build)
+        force = result.force
+        if not (math.isfinite(cfl) and (math.isfinite(float(force.sum())) or bool(np.all(np.isfinite(force))))):
             raise SimulationDiverged(self.step_index, "nan")
         bound = self._cfl_bound(dt, c.max_cfl)
         if not cfl <= bound:
