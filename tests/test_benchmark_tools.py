@@ -35,12 +35,18 @@ print("ok")
 """
 
 
+def _run_from_the_checkout(script: str) -> None:
+    """Run ``script`` in a fresh interpreter at the repository root (the benchmarks set thread
+    variables when imported, which must not leak into this process) and expect it to print ok."""
+    out = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("ok")
+
+
 def test_fsi_paired_imports_the_base_commit_under_its_own_name() -> None:
     if subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True).returncode != 0:
         pytest.skip("not a git checkout")
-    out = subprocess.run([sys.executable, "-c", _CHECK], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().endswith("ok")
+    _run_from_the_checkout(_CHECK)
 
 
 _KERNELS = """
@@ -66,9 +72,7 @@ print("ok")
 def test_fsi_kernels_calls_every_kernel_on_a_real_step() -> None:
     # an A/A run of each kernel on the checkout: the builders wire real arguments, the kernel
     # writes its output, and two builds of one side agree (so an A/B difference is the code's)
-    out = subprocess.run([sys.executable, "-c", _KERNELS], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().endswith("ok")
+    _run_from_the_checkout(_KERNELS)
 
 
 _ROUNDS = """
@@ -84,6 +88,4 @@ print("ok")
 
 
 def test_fsi_step_judges_repeated_episodes_on_their_median() -> None:
-    out = subprocess.run([sys.executable, "-c", _ROUNDS], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().endswith("ok")
+    _run_from_the_checkout(_ROUNDS)
