@@ -97,11 +97,11 @@ def test_box_covers_the_stencils_and_the_gradients_they_take():
     gradient across their faces), one below the v stencils in y, three past every stencil."""
     fluid = small_channel("stretched")
     for angle in (-0.3, 0.0, 0.3, 0.5):
-        first = Markers.build(fluid.grid, *plate(angle)).first
-        (lo_u, lo_v), (hi_u, hi_v) = first.min(axis=0).tolist(), first.max(axis=0).tolist()
+        markers = Markers.build(fluid.grid, *plate(angle))
+        (lo_u, lo_v), (hi_u, hi_v) = markers.first.min(axis=0).tolist(), markers.first.max(axis=0).tolist()
         expected = (slice(min(lo_u[0] - 1, lo_v[0]), max(hi_u[0], hi_v[0]) + 3),
                     slice(min(lo_u[1], lo_v[1] - 1), max(hi_u[1], hi_v[1]) + 3))
-        assert Markers.build(fluid.grid, *plate(angle)).box == expected
+        assert markers.box == expected
 
 
 def test_spreading_on_the_patch_is_spreading_on_the_grid():
