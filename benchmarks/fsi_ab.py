@@ -114,7 +114,7 @@ def main() -> None:
     if unknown or args.rounds < 1:
         parser.error(f"unknown case(s) {unknown} (choose from {[*CASES, 'learned_policy']}) or --rounds < 1")
     result: dict = {"meta": {"cpu": cpu_summary(), "cpus": os.cpu_count(), "base": args.base,
-                             "checkout": git_commit(),  # "-dirty" if a tracked file is modified
+                             "checkout": git_commit(),  # "-dirty" if tracked code differs from the commit
                              "command": "python " + " ".join(["benchmarks/fsi_ab.py", *sys.argv[1:]]),
                              "load_average_before": os.getloadavg()}, "cases": {}}
     with tempfile.TemporaryDirectory(prefix="fsi-ab-") as tmp:
