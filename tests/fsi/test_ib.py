@@ -6,6 +6,7 @@ import pytest
 from aptrl.solvers.fsi.fluid import FlowBoundaries, FluidSolver
 from aptrl.solvers.fsi.grid import Grid
 from aptrl.solvers.fsi.ib import (
+    CouplingNotConverged,
     LatticeGreensFunction,
     Markers,
     StrongCoupling,
@@ -279,3 +280,50 @@ def test_overwriting_the_prediction_gives_the_copys_result():
     u, v = u0.copy(), v0.copy()
     first = coupling.solve_force(u, v, markers, kick, C, initial_force=0.5 * kick, overwrite_flow=True)
     assert coupling.solve_force(u, v, markers, kick, C, start=first).project().u is u
+
+
+def _light_plate_on_the_stretched_grid():
+    fluid = small_channel("stretched")
+    markers = Markers.build(fluid.grid, *plate(0.2, 21))
+    C = fluid.dt / 0.4 * np.eye(2 * markers.size)
+    kick = np.tile([0.0, 0.01], (markers.size, 1))
+    return fluid, markers, C, kick
+
+
+def test_the_compiled_corrections_are_the_python_loop():
+    """Where the pressure solver's box operators exist (lines along x, a dense cross-stream
+    basis: the fin-ray grid, and this stretched one), the defect correction runs as one
+    compiled call (``ib._corrections``); it is the Python loop's operations in the same
+    order, calling the same LAPACK and BLAS routines, so the results agree to round-off
+    (bit for bit on the machines measured; BLAS may choose other kernels elsewhere)."""
+    fluid, markers, C, kick = _light_plate_on_the_stretched_grid()
+    assert fluid.poisson.box_operators(markers.box[1]) is not None
+    assert small_channel("uniform").poisson.box_operators(markers.box[1]) is None  # transforms
+    u, v = fluid.predict()
+    results = []
+    for compiled in (True, False):
+        coupling = StrongCoupling(fluid, tolerance=1e-11, compiled=compiled)
+        results.append(coupling.solve(u, v, markers, kick, C, initial_force=0.3 * kick))
+    fast, loop = results
+    assert fast.iterations == loop.iterations >= 1  # at least one correction taken
+    assert fast.residual == pytest.approx(loop.residual, rel=1e-9, abs=1e-16)
+    for name in ("force", "body_velocity", "u", "v", "phi"):
+        a, b = getattr(fast, name), getattr(loop, name)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.max(np.abs(b)), err_msg=name)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_coupling_that_fails_says_why_on_either_path(compiled):
+    """The compiled loop reports its failures as the Python loop raises them: a tolerance
+    not met within ``max_iterations`` is :class:`CouplingNotConverged` with its residual and
+    cause; a non-finite body velocity is a ValueError that says so."""
+    fluid, markers, C, kick = _light_plate_on_the_stretched_grid()
+    u, v = fluid.predict()
+    strict = StrongCoupling(fluid, tolerance=1e-30, max_iterations=1, compiled=compiled)
+    with pytest.raises(CouplingNotConverged, match="after 1 corrections") as failure:
+        strict.solve(u, v, markers, kick, C)
+    assert 0.0 < failure.value.residual < 1e-6
+    bad = kick.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="not finite after 1 corrections"):
+        StrongCoupling(fluid, compiled=compiled).solve(u, v, markers, bad, C)

@@ -95,10 +95,11 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-import scipy.linalg
 
+from . import lapack
 from .fluid import FluidSolver, G, _courant_rate_or_nan, _divergence
 from .grid import Grid
+from .poisson import _thomas_block_add
 
 
 class CouplingNotConverged(RuntimeError):
@@ -588,32 +589,94 @@ def max_abs_difference(a, b):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
-    """``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step) in one pass, the
-    operations of ``(dt * A_1 + C)`` and then ``M_ii += alpha``."""
+def _factorised_preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
+    """LU factors of ``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step),
+    formed column-major and factorised by LAPACK in one compiled call: the factors, the
+    1-based pivots and LAPACK's ``info`` (:func:`.lapack.getrf`)."""
     n = unit_matrix.shape[0]
-    M = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
+    M = np.empty((n, n)).T  # column-major, as LAPACK reads it
+    for j in range(n):
+        for i in range(n):
             M[i, j] = dt * unit_matrix[i, j] + C[i, j]
+    for i in range(n):
         M[i, i] += alpha
-    return M
+    piv, info = lapack.getrf(M)
+    return M, piv, info
 
 
-def _getrf(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """LU factors of ``M`` (overwritten), LAPACK directly: scipy's ``lu_factor`` wrapper costs
-    as much as the factorisation of the 82 x 82 coupling matrix."""
-    lu, piv, info = scipy.linalg.lapack.dgetrf(M, overwrite_a=True)
+def _getrf(unit_matrix: np.ndarray, dt: float, C: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """The factorised preconditioner (:func:`_factorised_preconditioner`); an exactly
+    singular ``M`` is left to the residual check to report."""
+    lu, piv, info = _factorised_preconditioner(unit_matrix, dt, C, alpha)
     if info < 0:
         raise ValueError(f"dgetrf: illegal argument {-info}")
-    return lu, piv  # info > 0 (exactly singular): the residual check reports the failure
+    return lu, piv
 
 
 def _getrs(lu: tuple[np.ndarray, np.ndarray], b: np.ndarray) -> np.ndarray:
-    x, info = scipy.linalg.lapack.dgetrs(*lu, b)
+    x, info = lapack.getrs(lu[0], lu[1], b)
     if info != 0:
         raise ValueError(f"dgetrs: illegal argument {-info}")
     return x
+
+
+@numba.njit(cache=True)
+def _points_velocity(u, v, phi_hat, box, backward, first, kernel, inv_cx, inv_cy):  # pragma: no cover
+    """``J P u`` at the points, flattened: :meth:`Markers.interpolate_projected` of ``u, v``
+    with the potential on the box synthesised from ``phi_hat`` (``phi_hat[x0:x1] @ backward``,
+    :meth:`.PoissonSolver.synthesise_box`)."""
+    x0, x1, y0 = box[0], box[1], box[2]
+    phi_box = np.ascontiguousarray(phi_hat[x0:x1, :]) @ backward
+    out = np.empty((first.shape[0], 2))
+    _gather(u, v, first, kernel, out)
+    _gather_gradient(phi_box, x0, y0, inv_cx, inv_cy, first, kernel, out)
+    return out.ravel()
+
+
+#: how :func:`_corrections` ended
+CONVERGED, NOT_CONVERGED, NOT_FINITE, SOLVE_FAILED = 0, 1, 2, 3
+
+
+@numba.njit(cache=True)
+def _corrections(lu, piv, C, target, force, alpha, tolerance, max_iterations, u, v, phi_hat,
+                 first, kernel, scale, patch_first, patch, box, inv_dx, inv_dy, inv_cx, inv_cy,
+                 forward, backward, lower, upper, inv):  # pragma: no cover
+    """The defect correction of :meth:`StrongCoupling.solve_force` in one compiled loop (the
+    same operations in the same order: the module doc's ``repeat`` loop).
+
+    ``force`` (flat), ``u, v`` and ``phi_hat`` are updated in place. ``patch`` is
+    ``(ux, uy, nux, nuy, vx, vy, nvx, nvy)`` and ``patch_first`` the stencils relative to the box
+    (:attr:`Markers.patch`), ``box`` ``(x0, x1, y0, y1)`` (:attr:`Markers.box`), ``scale`` the
+    points' spreading factors, ``forward, backward, lower, upper, inv`` the box operators of
+    :meth:`.PoissonSolver.box_operators`. Returns how it ended (:data:`CONVERGED`,
+    :data:`NOT_CONVERGED`, :data:`NOT_FINITE`, :data:`SOLVE_FAILED`), the index of the last
+    correction, the last residual and the body velocity ``target - C force``.
+    """
+    x0, x1, y0, y1 = box[0], box[1], box[2], box[3]
+    zero = np.zeros(force.size)
+    slip = target - C @ force - alpha * force - _points_velocity(
+        u, v, phi_hat, box, backward, first, kernel, inv_cx, inv_cy)
+    body = target - C @ force
+    residual = np.nan
+    for iteration in range(max_iterations + 1):
+        increment, info = lapack.getrs(lu, piv, slip)
+        if info != 0:
+            return SOLVE_FAILED, iteration, residual, body
+        force += increment
+        # the increment is a source on the box only: spread, differenced and added there
+        div = _spread_on_patch(increment.reshape(-1, 2), scale, patch_first, kernel, u, v,
+                               patch[0], patch[1], patch[2], patch[3], patch[4], patch[5], patch[6], patch[7],
+                               inv_dx, inv_dy, x0, y0, x1 - x0, y1 - y0)
+        _thomas_block_add(div @ forward, x0, lower, upper, inv, phi_hat)
+        body = target - C @ force
+        slip = body - alpha * force - _points_velocity(u, v, phi_hat, box, backward, first, kernel,
+                                                       inv_cx, inv_cy)
+        residual = max_abs_difference(slip, zero)
+        if residual <= tolerance:
+            return CONVERGED, iteration, residual, body
+        if not math.isfinite(residual):
+            return NOT_FINITE, iteration, residual, body
+    return NOT_CONVERGED, max_iterations, residual, body
 
 
 class StrongCoupling:
@@ -630,12 +693,17 @@ class StrongCoupling:
         exact: form ``A`` exactly (``2N`` pressure solves) instead of the lattice
             Green's function; for fixed bodies, where it is formed once.
         regularisation: ``alpha`` in units of ``dt / (rho h)`` (module doc).
+        compiled: run the correction loop as one compiled call (:func:`_corrections`) where
+            the pressure solver's box operators allow it (:meth:`.PoissonSolver.box_operators`;
+            the fin-ray grid does); False keeps the loop in Python, step by step (the same
+            operations: the reference the compiled loop is tested against).
     """
 
     def __init__(self, fluid: FluidSolver, tolerance: float = 1e-7, max_iterations: int = 20,
                  refresh_distance: float = 0.0, exact: bool = False,
-                 regularisation: float = 1e-5) -> None:
+                 regularisation: float = 1e-5, compiled: bool = True) -> None:
         self.fluid = fluid
+        self.compiled = bool(compiled)
         self.tolerance, self.max_iterations = float(tolerance), int(max_iterations)
         self.refresh_distance, self.exact = float(refresh_distance), bool(exact)
         dx, dy = fluid.grid.core_spacing
@@ -751,9 +819,30 @@ class StrongCoupling:
             assert self._lu is not None
             lu = self._lu
         else:
-            lu = _getrf(_preconditioner(self._fluid_matrix, dt, C, alpha))
+            lu = _getrf(self._fluid_matrix, dt, C, alpha)
             self._lu, self._lu_key, self._lu_mobility = lu, key, mobility
         target = u_free.ravel()
+        operators = poisson.box_operators(ys) if self.compiled else None
+        if operators is not None:  # the loop below in one compiled call
+            (ux, uy), (vx, vy), patch_first = markers.patch
+            dx, dy = markers.grid.core_spacing
+            status, iteration, residual, body = _corrections(
+                lu[0], lu[1], np.ascontiguousarray(C, dtype=float), np.ascontiguousarray(target, dtype=float),
+                force, alpha, self.tolerance, self.max_iterations, u, v, phi_hat, markers.first,
+                markers.kernel, markers.weights * (scale / (dx * dy)), patch_first,
+                np.array([ux.start, uy.start, ux.stop - ux.start, uy.stop - uy.start,
+                          vx.start, vy.start, vx.stop - vx.start, vy.stop - vy.start]),
+                np.array([xs.start, xs.stop, ys.start, ys.stop]), fluid.inv_dx, fluid.inv_dy,
+                fluid.inv_cx, fluid.inv_cy, *operators)
+            if status == CONVERGED:
+                return CoupledForce(fluid, u, v, phi_hat, force.reshape(-1, 2), body.reshape(-1, 2),
+                                    residual, iteration, step_key)
+            if status == SOLVE_FAILED:
+                raise ValueError("dgetrs: illegal argument")
+            if status == NOT_FINITE:
+                raise ValueError(f"the coupled force is not finite after {iteration + 1} corrections"
+                                 " (non-finite flow, body velocity or mobility)")
+            raise CouplingNotConverged(residual, self.max_iterations, *self._diagnose(u_star, v_star, markers, dt))
         zero = np.zeros(n2)
         slip = target - C @ force - alpha * force - at_points()
         for iteration in range(self.max_iterations + 1):

@@ -49,7 +49,7 @@ responses at once.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
@@ -412,6 +412,20 @@ class _LineSolver:
         return out if line_axis == -2 else np.swapaxes(out, -1, -2)
 
 
+class BoxOperators(NamedTuple):
+    """:meth:`PoissonSolver.box_operators`: on a box of cross-stream cells ``ys``, ``forward``
+    is ``F[:, ys].T`` and ``backward`` is ``B[ys].T`` (contiguous) of the cross-stream basis, so
+    that the spectral source of a box right-hand side ``r`` is ``r @ forward`` and the box of
+    ``phi`` is ``phi_hat[xs] @ backward``; ``lower, upper, inv`` are the streamwise line solver's
+    Thomas factors (:func:`_thomas_block_add`)."""
+
+    forward: np.ndarray
+    backward: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    inv: np.ndarray
+
+
 class PoissonSolver:
     """Exact solver of ``D G phi = b`` on ``grid`` with the given boundary sides.
 
@@ -518,6 +532,20 @@ class PoissonSolver:
             if self._lines.add_block_solution(block, xs.indices(self.grid.shape[0])[0], phi_hat):
                 return
         phi_hat += self.solve_spectral(rhs, box)
+
+    def box_operators(self, ys: slice) -> BoxOperators | None:
+        """The matrices and line factors behind :meth:`add_solve_spectral_box` and
+        :meth:`synthesise_box` on a box of the cross-stream cells ``ys`` (any streamwise
+        cells), for compiled code that applies them itself (:func:`.ib._corrections`):
+        where the lines run along x, the cross-stream basis is dense and no mode is singular.
+        None where those methods take another route."""
+        if not (self.line_axis == 0 and self._spectral.transform is None
+                and self._lines.pseudo_inverse is None and ys.step in (None, 1)):
+            return None
+        lines = self._lines
+        return BoxOperators(forward=np.ascontiguousarray(self._spectral.F[:, ys].T),
+                            backward=np.ascontiguousarray(self._spectral.B[ys].T),
+                            lower=lines.lower, upper=lines.upper, inv=lines.inv)
 
     def synthesise(self, phi_hat: np.ndarray) -> np.ndarray:
         """``phi`` from the coefficients of :meth:`solve_spectral`."""
