@@ -252,7 +252,10 @@ def _fold_forward(Fe: np.ndarray, Fo: np.ndarray, a: np.ndarray, axis: int) -> n
         return np.concatenate((Fe @ (top + bottom), Fo @ (top - bottom)), axis=-2)
     if a.ndim == 2:  # one field (every step): the fold in one compiled pass
         total, difference = _fold_lines(a)
-        return np.concatenate((total @ Fe.T, difference @ Fo.T), axis=1)
+        out = np.empty((a.shape[0], 2 * h))  # both products written in place: no concatenation
+        np.matmul(total, Fe.T, out=out[:, :h])
+        np.matmul(difference, Fo.T, out=out[:, h:])
+        return out
     top, bottom = a[..., :h], a[..., ::-1][..., :h]
     return np.concatenate(((top + bottom) @ Fe.T, (top - bottom) @ Fo.T), axis=-1)
 
