@@ -426,13 +426,13 @@ def test_rewind_keeps_the_linearisation_as_the_next_steps_start(monkeypatch) -> 
     ray.mobility(dt, root, epsilon, load_ref=load_ref)
     ray.step(dt, root, epsilon, load_ref)
     calls: list[tuple[bool, bool]] = []
-    solve = finray._alpha_step
+    solve = finray._advanced_step
 
     def spy(*args):
-        calls.append((bool(args[14]), bool(args[16])))  # (predictor start, chord)
+        calls.append((bool(args[14]), bool(args[19])))  # (predictor start, chord)
         return solve(*args)
 
-    monkeypatch.setattr(finray, "_alpha_step", spy)
+    monkeypatch.setattr(finray, "_advanced_step", spy)
     corrected = load_ref + rng.normal(0, 0.1, (n + 1, 2))
     ray.rewind(start)
     ray.step(dt, root, epsilon, corrected)

@@ -602,7 +602,7 @@ def _newton_chord(theta_n, omega_0, acc_0, c_v, c_a, h, mass, force, root_acc, c
 def _alpha_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2,
                 beta_dt2, c_v, c_a, predict, guess, chord, lu, piv, h, mass, force, root_acc, c_bend,
                 c_clamp, shear_h, d, beta, offset, tol, max_iter):
-    """Generalized-alpha step around :func:`_newton` (``BilaminarRay._solve_step``): the
+    """Generalized-alpha step around :func:`_newton` (:func:`_linearised_step`, :func:`_advanced_step`): the
     affine parts aux_0, omega_0, acc_0, the predictor (``predict``: second-order Taylor
     step, else ``guess``), Newton, and theta, omega, acc, aux at t + dt. With ``chord``,
     Newton first keeps the factors ``lu, piv`` of a nearby tangent (at most 6 corrections;
@@ -735,6 +735,51 @@ def _mobility_matrix(theta, omega, c_v, h, weights, lu, piv):
             coupling[2 * (j + 1), c] = sum_x[c]
             coupling[2 * (j + 1) + 1, c] = sum_y[c]
     return coupling, x
+
+
+@njit(cache=True, error_model="numpy")
+def _linearised_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2,
+                     beta_dt2, c_v, c_a, no_lu, no_piv, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d,
+                     beta, offset, tol, max_iter, weights, root_pos, root_vel, load_ref):
+    """The compiled part of :meth:`BilaminarRay.mobility` in one call: the step from the
+    predictor under ``force`` (:func:`_alpha_step`, full Newton), the mobility at its end
+    (:func:`_mobility_matrix`) and the free velocity ``U_free`` that makes the linear model
+    exact at ``load_ref``. Returns (U_free, C, theta, angles per load, LU, pivots, Newton's
+    iterations and error bound); the caller raises if Newton failed."""
+    theta, omega, _, _, iterations, norm, lu, piv = _alpha_step(
+        theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2, beta_dt2, c_v, c_a,
+        True, theta_n, False, no_lu, no_piv, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta,
+        offset, tol, max_iter)
+    coupling, angles_per_load = _mobility_matrix(theta, omega, c_v, h, weights, lu, piv)
+    _, velocities, _ = _node_kinematics(theta, omega, np.zeros_like(theta), h, root_pos, root_vel, root_acc)
+    u_free = velocities - (coupling @ load_ref.ravel()).reshape(-1, 2)
+    return u_free, coupling, theta, angles_per_load, lu, piv, iterations, norm
+
+
+@njit(cache=True, error_model="numpy")
+def _advanced_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2,
+                   beta_dt2, c_v, c_a, predict, lin_angles, angles_per_load, lin_load, load, chord, lu, piv,
+                   h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta, offset, tol, max_iter,
+                   root_pos, root_vel, root_angular_velocity, offset_rate):
+    """The compiled part of :meth:`BilaminarRay.step` in one call: the linearisation's guess
+    of the angles (unless ``predict``), the step (:func:`_alpha_step`; a chord on ``lu, piv``
+    with ``chord``), the node kinematics and the root reactions at its end. Returns (theta,
+    omega, acc, aux, Newton's iterations and error bound, positions, velocities,
+    accelerations, root force, moment, offset force, power); the caller raises if Newton
+    failed."""
+    guess = theta_n
+    if not predict:  # the angles the last mobility() predicts under this load
+        guess = lin_angles - theta_n + angles_per_load @ (load - lin_load).ravel()
+    theta, omega, acc, aux, iterations, norm, _, _ = _alpha_step(
+        theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2, beta_dt2, c_v, c_a,
+        predict, guess, chord, lu, piv, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta, offset,
+        tol, max_iter)
+    positions, velocities, accelerations = _node_kinematics(theta, omega, acc, h, root_pos, root_vel, root_acc)
+    force_root, moment, offset_force, power = _root_reactions(
+        mass, accelerations, force, theta, beta, offset, d, c_clamp, shear_h, root_vel, root_angular_velocity,
+        offset_rate)
+    return (theta, omega, acc, aux, iterations, norm, positions, velocities, accelerations, force_root, moment,
+            offset_force, power)
 
 
 # ---------------------------------------------------------------------------------------
@@ -933,24 +978,29 @@ class BilaminarRay:
         fails (the state is then left unchanged).
         """
         dt, offset, force = self._check_step_input(dt, root, epsilon, load)
-        guess = self._linear_guess(dt, root, offset, np.asarray(load, dtype=float))
-        # from the linearisation's guess, Newton keeps its tangent's factors (a chord
-        # iteration: the load, and so the tangent, differ little; same tolerance)
+        load = np.asarray(load, dtype=float)
+        # from the last mobility()'s guess for this very step, Newton keeps its tangent's
+        # factors (a chord iteration: the load, and so the tangent, differ little; same
+        # tolerance); otherwise full Newton from the predictor
         lin = self._linearisation
-        factors = None if guess is None or lin is None else (lin.lu, lin.piv)
-        theta, omega, acc, aux, _ = self._solve_step(dt, root, offset, force, False, guess, factors)
-        self._set(
-            theta,
-            omega,
-            acc,
-            aux,
-            root,
-            offset,
-            self.time + dt,
-            self.step_count + 1,
-            force,
-            offset_rate=(offset - self._offset) / dt,
-        )
+        if not (lin is not None and lin.dt == dt and lin.root is root and lin.offset == offset
+                and lin.step_count == self.step_count):
+            lin = None
+        offset_rate = (offset - self._offset) / dt
+        (theta, omega, acc, aux, iterations, norm, positions, velocities, accelerations, force_root, moment,
+         offset_force, power) = _advanced_step(
+            self.angles, self.angular_velocities, self._acc, self._aux, *self._integrator(dt), lin is None,
+            self.angles if lin is None else lin.angles, self._no_lu if lin is None else lin.angles_per_load,
+            load if lin is None else lin.load, load, lin is not None, self._no_lu if lin is None else lin.lu,
+            self._no_piv if lin is None else lin.piv, self.element_length, self._mass, force,
+            np.asarray(root.acceleration, dtype=float), self._c_bend, self._c_clamp, self._shear_h, self._d,
+            float(root.angle), offset, self.newton_tol, self.max_newton_iterations,
+            np.asarray(root.position, dtype=float), np.asarray(root.velocity, dtype=float),
+            float(root.angular_velocity), float(offset_rate))
+        self._check_newton(dt, iterations, norm)
+        self._store(theta, omega, acc, aux, root, offset, self.time + dt, self.step_count + 1,
+                    (positions, velocities, accelerations))
+        self._store_reactions(force_root, moment, offset_force, offset_rate, power)
 
     def mobility(
         self,
@@ -978,17 +1028,18 @@ class BilaminarRay:
         if load_ref is None:
             load_ref = np.zeros((self.n_elements + 1, 2))
         dt, offset, force = self._check_step_input(dt, root, epsilon, load_ref)
-        theta, omega, _, _, (lu, piv) = self._solve_step(dt, root, offset, force, True)
-        c_v = self._gamma / (self._beta_n * dt)
-        coupling, angles_per_load = _mobility_matrix(theta, omega, c_v, self.element_length, self.weights,
-                                                     lu, piv)
+        load_ref = np.array(load_ref, dtype=float)  # a copy: the linearisation keeps it
+        u_free, coupling, theta, angles_per_load, lu, piv, iterations, norm = _linearised_step(
+            self.angles, self.angular_velocities, self._acc, self._aux, *self._integrator(dt), self._no_lu,
+            self._no_piv, self.element_length, self._mass, force, np.asarray(root.acceleration, dtype=float),
+            self._c_bend, self._c_clamp, self._shear_h, self._d, float(root.angle), offset, self.newton_tol,
+            self.max_newton_iterations, self.weights, np.asarray(root.position, dtype=float),
+            np.asarray(root.velocity, dtype=float), load_ref)
+        self._check_newton(dt, iterations, norm)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
         self._linearisation = self._last_mobility = _Linearisation(
-            dt, root, offset, int(self.step_count), self.time, theta, angles_per_load,
-            np.array(load_ref, dtype=float), lu, piv)
-        _, velocities, _ = self._kinematics(theta, omega, np.zeros_like(theta), root)
-        u_free = velocities - (coupling @ np.asarray(load_ref, dtype=float).ravel()).reshape(-1, 2)
+            dt, root, offset, int(self.step_count), self.time, theta, angles_per_load, load_ref, lu, piv)
         return u_free, coupling
 
     # -- statics and diagnostics -----------------------------------------------------
@@ -1118,45 +1169,23 @@ class BilaminarRay:
             offset,
         )
 
-    def _linear_guess(self, dt: float, root: RootState, offset: float, load: np.ndarray) -> np.ndarray | None:
-        """Angle increment predicted by the last :meth:`mobility` for this very step, or None."""
-        lin = self._linearisation
-        if (lin is None or lin.dt != dt or lin.root is not root or lin.offset != offset
-                or lin.step_count != self.step_count):
-            return None
-        return lin.angles - self.angles + lin.angles_per_load @ (load - lin.load).ravel()
-
-    def _solve_step(self, dt: float, root: RootState, offset: float, force: np.ndarray, want_factors: bool,
-                    guess: np.ndarray | None = None, factors: tuple | None = None):
-        """Generalized-alpha predictor and Newton solve of R(theta_{n+1}) = 0.
-
-        Post-condition: (theta, omega, acc, aux, factors) at t + dt with acc the true
-        angular acceleration, aux the auxiliary generalized-alpha acceleration and factors
-        (LU, pivots) of the tangent dR/dtheta that Newton used last (None unless
-        ``want_factors``; only with ``factors=None``, when it is Newton's own). Raises
-        StructureDivergedError. The state is not changed.
-        """
+    def _integrator(self, dt: float) -> tuple[float, ...]:
+        """The generalized-alpha scalars of a step ``dt`` in :func:`_alpha_step`'s order (dt,
+        beta dt, the auxiliary ratio, gamma, alpha_m, alpha_f, dt^2 / 2, beta dt^2, c_v, c_a).
+        Everything at t + dt is affine in the increment x = theta_{n+1} - theta_n:
+        aux = x / (beta dt^2) + aux_0, omega = c_v x + omega_0, acc = c_a x + acc_0."""
         am, af, gamma, beta_n = self._alpha_m, self._alpha_f, self._gamma, self._beta_n
-        theta_n, omega_n, acc_n, aux_n = self.angles, self.angular_velocities, self._acc, self._aux
-        # Everything at t + dt is affine in the increment x = theta_{n+1} - theta_n:
-        # aux = x / (beta dt^2) + aux_0, omega = c_v x + omega_0, acc = c_a x + acc_0.
-        # The scalars here, the arrays in one compiled call (_alpha_step: the same operations).
-        c_v = gamma / (beta_n * dt)
-        c_a = (1.0 - am) / ((1.0 - af) * beta_n * dt**2)
-        root_acc = np.asarray(root.acceleration, dtype=float)
-        theta, omega, acc, aux, iterations, norm, lu, piv = _alpha_step(
-            theta_n, omega_n, acc_n, aux_n, dt, beta_n * dt, (0.5 - beta_n) / beta_n, gamma, am, af,
-            0.5 * dt**2, beta_n * dt**2, c_v, c_a, guess is None, theta_n if guess is None else guess,
-            factors is not None, *(factors if factors is not None else (self._no_lu, self._no_piv)),
-            self.element_length, self._mass, force, root_acc, self._c_bend, self._c_clamp, self._shear_h,
-            self._d, float(root.angle), offset, self.newton_tol, self.max_newton_iterations)
+        return (dt, beta_n * dt, (0.5 - beta_n) / beta_n, gamma, am, af, 0.5 * dt**2, beta_n * dt**2,
+                gamma / (beta_n * dt), (1.0 - am) / ((1.0 - af) * beta_n * dt**2))
+
+    def _check_newton(self, dt: float, iterations: int, norm: float) -> None:
+        """Raise :class:`StructureDivergedError` where the step's Newton solve did not converge."""
         if not norm <= self.newton_tol:
             raise StructureDivergedError(
                 f"structure step {self.step_count + 1} (t={self.time + dt:.6g} s, dt={dt:g} s): "
                 f"Newton correction of the element angles |dtheta|={norm:.3g} rad after "
                 f"{iterations} iterations (tol {self.newton_tol:g})"
             )
-        return theta, omega, acc, aux, ((lu, piv) if want_factors and factors is None else None)
 
     def _kinematics(self, theta, omega, acc, root: RootState):
         return _node_kinematics(
@@ -1169,14 +1198,17 @@ class BilaminarRay:
             np.asarray(root.acceleration, dtype=float),
         )
 
-    def _store(self, theta, omega, acc, aux, root, offset, time, step_count) -> None:
-        """Post-condition: state and the node kinematics derived from it are current."""
+    def _store(self, theta, omega, acc, aux, root, offset, time, step_count, kinematics=None) -> None:
+        """Post-condition: state and the node kinematics derived from it are current
+        (``kinematics``: the positions, velocities and accelerations of this state, where the
+        caller computed them already)."""
         self._linearisation = None  # mobility() about a former state is no guess
         self.angles, self.angular_velocities, self._acc, self._aux = theta, omega, acc, aux
         self._root, self._offset = root, float(offset)
         self.epsilon = self._offset / self.params.length
         self.time, self.step_count = float(time), int(step_count)
-        self.positions, self.velocities, self.accelerations = self._kinematics(theta, omega, acc, root)
+        self.positions, self.velocities, self.accelerations = (
+            self._kinematics(theta, omega, acc, root) if kinematics is None else kinematics)
 
     def _set(self, theta, omega, acc, aux, root, offset, time, step_count, force, offset_rate):
         """Store the new state and its root reactions (d'Alembert force, dE/dbeta, dE/dDelta0)."""
@@ -1185,6 +1217,9 @@ class BilaminarRay:
             self._mass, self.accelerations, force, theta, float(root.angle), float(offset), self._d,
             self._c_clamp, self._shear_h, np.asarray(root.velocity, dtype=float), float(root.angular_velocity),
             float(offset_rate))
+        self._store_reactions(force_root, moment, offset_force, offset_rate, power)
+
+    def _store_reactions(self, force_root, moment, offset_force, offset_rate, power) -> None:
         self._reactions = RootReactions(
             force=force_root,
             moment=float(moment),

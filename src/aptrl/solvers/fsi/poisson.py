@@ -474,6 +474,7 @@ class PoissonSolver:
             # the (at most one) zero mode is the constant; projecting it out is exact
             self._inverse_eigenvalues = np.where(singular, 0.0, 1.0 / np.where(singular, 1.0, lam))
             return
+        self._box_operators: dict[tuple[int, int], BoxOperators] = {}  # box_operators by cross-stream cells
         s = 1 - self.line_axis  # spectral direction
         self._spectral = _Diagonalisation1D.build(faces[s], sides[s], "auto" if fast[s] else "dense")
         self._lines = _LineSolver(faces[self.line_axis], sides[self.line_axis], self._spectral.eigenvalues)
@@ -541,14 +542,21 @@ class PoissonSolver:
         :meth:`synthesise_box` on a box of the cross-stream cells ``ys`` (any streamwise
         cells), for compiled code that applies them itself (:func:`.ib._corrections`):
         where the lines run along x, the cross-stream basis is dense and no mode is singular.
-        None where those methods take another route."""
+        None where those methods take another route. The few boxes a body visits are kept."""
         if not (self.line_axis == 0 and self._spectral.transform is None
                 and self._lines.pseudo_inverse is None and ys.step in (None, 1)):
             return None
-        lines = self._lines
-        return BoxOperators(forward=np.ascontiguousarray(self._spectral.F[:, ys].T),
-                            backward=np.ascontiguousarray(self._spectral.B[ys].T),
-                            lower=lines.lower, upper=lines.upper, inv=lines.inv)
+        key = ys.indices(self.grid.shape[1])[:2]
+        operators = self._box_operators.get(key)
+        if operators is None:
+            if len(self._box_operators) >= 32:  # a body moving across the channel: start again
+                self._box_operators.clear()
+            lines = self._lines
+            operators = self._box_operators[key] = BoxOperators(
+                forward=np.ascontiguousarray(self._spectral.F[:, ys].T),
+                backward=np.ascontiguousarray(self._spectral.B[ys].T),
+                lower=lines.lower, upper=lines.upper, inv=lines.inv)
+        return operators
 
     def synthesise(self, phi_hat: np.ndarray) -> np.ndarray:
         """``phi`` from the coefficients of :meth:`solve_spectral`."""
