@@ -10,6 +10,7 @@ from aptrl.solvers.fsi.ib import (
     LatticeGreensFunction,
     Markers,
     StrongCoupling,
+    all_finite,
     exact_fluid_matrix,
     max_abs_difference,
     roma_kernel,
@@ -133,8 +134,23 @@ def test_max_abs_difference_is_numpys_and_keeps_nan():
     assert np.isnan(max_abs_difference(bad, b))
 
 
+def test_all_finite_is_numpys_and_sees_past_an_overflowing_sum():
+    rng = np.random.default_rng(9)
+    a = rng.normal(size=(41, 2))
+    assert all_finite(a) and all_finite(a[:, 0]) and all_finite(np.zeros(0))
+    huge = np.full((41, 2), 1e308)  # finite, though its sum overflows
+    assert all_finite(huge)
+    for value in (np.nan, np.inf, -np.inf):
+        for where in (0, 40):
+            bad = a.copy()
+            bad[where, 1] = value
+            assert not all_finite(bad)
+
+
 def test_points_near_the_boundary_or_outside_the_uniform_core_are_rejected():
     fluid = small_channel()
+    with pytest.raises(ValueError, match="must be finite"):
+        Markers.build(fluid.grid, np.array([[0.0, np.nan]]), np.array([H]))
     with pytest.raises(ValueError, match="inside the domain"):
         Markers.build(fluid.grid, np.array([[-L + H, 0.0]]), np.array([H]))
     with pytest.raises(ValueError, match="uniform core"):

@@ -322,8 +322,7 @@ class Markers:
     def build(cls, grid: Grid, points: np.ndarray, weights: np.ndarray) -> Markers:
         points = np.asarray(points, dtype=float)
         n = points.shape[0]
-        # a sum is finite only if every entry is (an overflow falls through to the exact check)
-        if not math.isfinite(points.sum()) and not np.all(np.isfinite(points)):
+        if not all_finite(points):
             raise ValueError("immersed points must be finite")
         fits_x, fits_y = _kernel_fits(grid)
         a = _cells_from_first_face(points[:, 0], grid.xf, grid.core_spacing[0], fits_x)
@@ -589,6 +588,17 @@ def max_abs_difference(a, b):  # pragma: no cover
 
 
 @numba.njit(cache=True)
+def all_finite(a):  # pragma: no cover
+    """True if every entry of ``a`` is finite (``np.all(np.isfinite(a))`` in one compiled pass,
+    without its temporaries: the blow-up tests of a step)."""
+    flat = a.ravel()
+    for i in range(flat.size):
+        if not math.isfinite(flat[i]):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
 def _factorised_preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
     """LU factors of ``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step),
     formed column-major and factorised by LAPACK in one compiled call: the factors, the
@@ -639,20 +649,27 @@ CONVERGED, NOT_CONVERGED, NOT_FINITE, SOLVE_FAILED = 0, 1, 2, 3
 
 @numba.njit(cache=True)
 def _corrections(lu, piv, C, target, force, alpha, tolerance, max_iterations, u, v, phi_hat,
-                 first, kernel, scale, patch_first, patch, box, inv_dx, inv_dy, inv_cx, inv_cy,
+                 first, kernel, scale, box, inv_dx, inv_dy, inv_cx, inv_cy,
                  forward, backward, lower, upper, inv):  # pragma: no cover
     """The defect correction of :meth:`StrongCoupling.solve_force` in one compiled loop (the
     same operations in the same order: the module doc's ``repeat`` loop).
 
-    ``force`` (flat), ``u, v`` and ``phi_hat`` are updated in place. ``patch`` is
-    ``(ux, uy, nux, nuy, vx, vy, nvx, nvy)`` and ``patch_first`` the stencils relative to the box
-    (:attr:`Markers.patch`), ``box`` ``(x0, x1, y0, y1)`` (:attr:`Markers.box`), ``scale`` the
-    points' spreading factors, ``forward, backward, lower, upper, inv`` the box operators of
+    ``force`` (flat), ``u, v`` and ``phi_hat`` are updated in place. ``box`` is ``(x0, x1, y0,
+    y1)`` (:attr:`Markers.box`; the patch of ``u, v`` it implies is :attr:`Markers.patch`),
+    ``scale`` the points' spreading factors, ``forward, backward, lower, upper, inv`` the box operators of
     :meth:`.PoissonSolver.box_operators`. Returns how it ended (:data:`CONVERGED`,
     :data:`NOT_CONVERGED`, :data:`NOT_FINITE`, :data:`SOLVE_FAILED`), the index of the last
     correction, the last residual and the body velocity ``target - C force``.
     """
     x0, x1, y0, y1 = box[0], box[1], box[2], box[3]
+    # Markers.patch: the stencils relative to the box, and the u and v patches round it
+    patch_first = first.copy()
+    for k in range(first.shape[0]):
+        for c in range(2):
+            patch_first[k, c, 0] -= x0
+            patch_first[k, c, 1] -= y0
+    nux, nuy = x1 + 1 + 2 * G - x0, y1 + 2 * G - y0
+    nvx, nvy = x1 + 2 * G - x0, y1 + 1 + 2 * G - y0
     zero = np.zeros(force.size)
     slip = target - C @ force - alpha * force - _points_velocity(
         u, v, phi_hat, box, backward, first, kernel, inv_cx, inv_cy)
@@ -665,8 +682,7 @@ def _corrections(lu, piv, C, target, force, alpha, tolerance, max_iterations, u,
         force += increment
         # the increment is a source on the box only: spread, differenced and added there
         div = _spread_on_patch(increment.reshape(-1, 2), scale, patch_first, kernel, u, v,
-                               patch[0], patch[1], patch[2], patch[3], patch[4], patch[5], patch[6], patch[7],
-                               inv_dx, inv_dy, x0, y0, x1 - x0, y1 - y0)
+                               x0, y0, nux, nuy, x0, y0, nvx, nvy, inv_dx, inv_dy, x0, y0, x1 - x0, y1 - y0)
         _thomas_block_add(div @ forward, x0, lower, upper, inv, phi_hat)
         body = target - C @ force
         slip = body - alpha * force - _points_velocity(u, v, phi_hat, box, backward, first, kernel,
@@ -824,14 +840,11 @@ class StrongCoupling:
         target = u_free.ravel()
         operators = poisson.box_operators(ys) if self.compiled else None
         if operators is not None:  # the loop below in one compiled call
-            (ux, uy), (vx, vy), patch_first = markers.patch
             dx, dy = markers.grid.core_spacing
             status, iteration, residual, body = _corrections(
                 lu[0], lu[1], np.ascontiguousarray(C, dtype=float), np.ascontiguousarray(target, dtype=float),
                 force, alpha, self.tolerance, self.max_iterations, u, v, phi_hat, markers.first,
-                markers.kernel, markers.weights * (scale / (dx * dy)), patch_first,
-                np.array([ux.start, uy.start, ux.stop - ux.start, uy.stop - uy.start,
-                          vx.start, vy.start, vx.stop - vx.start, vy.stop - vy.start]),
+                markers.kernel, markers.weights * (scale / (dx * dy)),
                 np.array([xs.start, xs.stop, ys.start, ys.stop]), fluid.inv_dx, fluid.inv_dy,
                 fluid.inv_cx, fluid.inv_cy, *operators)
             if status == CONVERGED:

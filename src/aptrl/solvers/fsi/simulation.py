@@ -87,7 +87,15 @@ from .errors import SimulationDiverged
 from .finray import BilaminarRay, BilaminarRayParams, RayState, StructureDivergedError
 from .fluid import MAX_VISCOUS_NUMBER, FlowBoundaries, FlowState, FluidSolver, stable_cfl
 from .grid import Grid
-from .ib import CoupledForce, CouplingNotConverged, CouplingResult, Markers, StrongCoupling, max_abs_difference
+from .ib import (
+    CoupledForce,
+    CouplingNotConverged,
+    CouplingResult,
+    Markers,
+    StrongCoupling,
+    all_finite,
+    max_abs_difference,
+)
 from .kinematics import PitchPlunge
 
 #: the ways :meth:`FinRaySimulation.advance` splits a span at high CFL (``FinRayConfig.substep_split``)
@@ -549,10 +557,7 @@ class FinRaySimulation:
         c = self.config
         cfl = self.fluid.cfl(dt)
         self._cfl = cfl * c.dt / dt  # at the nominal step: decides the next step's sub-steps
-        # a sum is finite only if every entry is (an overflow falls through to the exact check,
-        # as in Markers.build)
-        force = result.force
-        if not (math.isfinite(cfl) and (math.isfinite(float(force.sum())) or bool(np.all(np.isfinite(force))))):
+        if not (math.isfinite(cfl) and all_finite(result.force)):
             raise SimulationDiverged(self.step_index, "nan")
         bound = self._cfl_bound(dt, c.max_cfl)
         if not cfl <= bound:
