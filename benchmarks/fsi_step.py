@@ -87,11 +87,13 @@ PHASES = [
     ("structure linearisation", finray.BilaminarRay, "mobility"),
     ("coupling assembly (lattice Green)", ib.StrongCoupling, "_assemble"),
     ("pressure forward + line solves", poisson.PoissonSolver, "solve_spectral"),
-    ("pressure on the ray's box", poisson.PoissonSolver, "synthesise_box"),
-    ("pressure on the ray's box", poisson.PoissonSolver, "add_solve_spectral_box"),
+    # the corrections' box solves run inside the compiled loop (ib._corrections) where the
+    # solver allows it, the fin-ray grid; these two rows then stay empty
+    ("pressure on the ray's box (Python loop)", poisson.PoissonSolver, "synthesise_box"),
+    ("pressure on the ray's box (Python loop)", poisson.PoissonSolver, "add_solve_spectral_box"),
     ("pressure synthesis", poisson.PoissonSolver, "synthesise"),
-    ("coupling (LU, spreading, rest)", ib.StrongCoupling, "solve_force"),
-    ("coupling (LU, spreading, rest)", ib.CoupledForce, "project"),
+    ("coupling (LU, corrections with their box solves, rest)", ib.StrongCoupling, "solve_force"),
+    ("coupling (LU, corrections with their box solves, rest)", ib.CoupledForce, "project"),
     ("structure step", finray.BilaminarRay, "step"),
     ("checks (CFL, blow-up)", simulation.FinRaySimulation, "_check"),
 ]
