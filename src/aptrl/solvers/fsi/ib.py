@@ -66,7 +66,11 @@ whose flow is projected only when accepted, or continued by the next pass from i
 unprojected flow and potential (no forward transform, no respreading) when not. Beyond
 ``max_iterations`` corrections :class:`CouplingNotConverged` is raised. ``M`` is
 reassembled when a point has moved by more than ``refresh_distance`` cells since the
-last assembly (default: any motion).
+last assembly (default: any motion). Where the pressure solver's box operators exist
+(:meth:`.PoissonSolver.box_operators`: lines along x and a dense cross-stream basis, as on
+the fin-ray grid), the correction loop runs as one compiled call (:func:`_corrections`,
+LAPACK through :mod:`.lapack`) with the Python loop's operations in the same order; a few
+Python-level calls per correction made it a fifth of a step's interpreter time.
 
 Regularisation. ``A + C`` has near-null modes: force patterns that alternate from
 point to point, which the 3-cell kernel averages away and a stiff (inextensible,
