@@ -346,9 +346,11 @@ def _courant_rate_or_nan(u, v, inv_dx, inv_dy):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _subtract_gradient(u, v, phi, inv_cx, inv_cy):
+def _subtract_gradient(u, v, phi, inv_cx, inv_cy, outlet_gap):
     """``u -= G phi`` on the interior faces of ghosted ``u``, ``v`` (in place);
-    ``inv_c*[i]`` is 1 / the distance between the centres either side of face ``i``."""
+    ``inv_c*[i]`` is 1 / the distance between the centres either side of face ``i``. With
+    ``outlet_gap > 0`` the last x face is an outlet with ``phi = 0`` on it, that far beyond
+    the last centre."""
     nx, ny = phi.shape
     for i in range(1, nx):
         for j in range(ny):
@@ -356,6 +358,9 @@ def _subtract_gradient(u, v, phi, inv_cx, inv_cy):
     for i in range(nx):
         for j in range(1, ny):
             v[i + G, j + G] -= (phi[i, j] - phi[i, j - 1]) * inv_cy[j]
+    if outlet_gap > 0.0:
+        for j in range(ny):
+            u[nx + G, j + G] += phi[nx - 1, j] / outlet_gap
 
 
 def _ghosted_coordinates(faces: np.ndarray, kinds: tuple[str, str]
@@ -623,22 +628,23 @@ class FluidSolver:
         if not (u.flags.c_contiguous and v.flags.c_contiguous):
             raise ValueError("subtract_gradient works in place: u and v must be C-contiguous")
         nx, ny = self.grid.shape
-        ub, vb = u.reshape(-1, *u.shape[-2:]), v.reshape(-1, *v.shape[-2:])
-        phib = phi.reshape(-1, nx, ny)
-        for b in range(ub.shape[0]):
-            _subtract_gradient(ub[b], vb[b], phib[b], self.inv_cx, self.inv_cy)
-        ui, vi = u[..., G:-G, G:-G], v[..., G:-G, G:-G]
+        # phi = 0 on an outlet face, half a cell beyond the last centre (in the kernel)
+        gap = self._outlet_gap if self.bc.x[1] == "outlet" else 0.0
+        if u.ndim == 2:
+            _subtract_gradient(u, v, phi, self.inv_cx, self.inv_cy, gap)
+        else:
+            ub, vb = u.reshape(-1, *u.shape[-2:]), v.reshape(-1, *v.shape[-2:])
+            phib = phi.reshape(-1, nx, ny)
+            for b in range(ub.shape[0]):
+                _subtract_gradient(ub[b], vb[b], phib[b], self.inv_cx, self.inv_cy, gap)
         if self.bc.x[0] == "periodic":
             wrap = (phi[..., 0, :] - phi[..., -1, :]) / (self.xv[G] - self.xv[G - 1])
-            ui[..., 0, :] -= wrap
-            ui[..., nx, :] -= wrap
-        if self.bc.x[1] == "outlet":
-            # phi = 0 on the outlet face, half a cell beyond the last centre
-            ui[..., nx, :] += phi[..., -1, :] / self._outlet_gap
+            u[..., G, G:-G] -= wrap
+            u[..., G + nx, G:-G] -= wrap
         if self.bc.y[0] == "periodic":
             wrap = (phi[..., :, 0] - phi[..., :, -1]) / (self.yu[G] - self.yu[G - 1])
-            vi[..., :, 0] -= wrap
-            vi[..., :, ny] -= wrap
+            v[..., G:-G, G] -= wrap
+            v[..., G:-G, G + ny] -= wrap
 
     def ghosted(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Physical-shaped fields ``(..., nx+1, ny)``, ``(..., nx, ny+1)`` with zero ghosts."""
