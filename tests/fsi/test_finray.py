@@ -426,11 +426,14 @@ def test_rewind_keeps_the_linearisation_as_the_next_steps_start(monkeypatch) -> 
     ray.mobility(dt, root, epsilon, load_ref=load_ref)
     ray.step(dt, root, epsilon, load_ref)
     calls: list[tuple[bool, bool]] = []
+    iterations: list[int] = []
     solve = finray._advanced_step
 
     def spy(*args):
         calls.append((bool(args[14]), bool(args[19])))  # (predictor start, chord)
-        return solve(*args)
+        result = solve(*args)
+        iterations.append(int(result[4]))
+        return result
 
     monkeypatch.setattr(finray, "_advanced_step", spy)
     corrected = load_ref + rng.normal(0, 0.1, (n + 1, 2))
@@ -442,6 +445,9 @@ def test_rewind_keeps_the_linearisation_as_the_next_steps_start(monkeypatch) -> 
     ray.step(dt, root, epsilon, corrected)
     assert calls[1:] == [(True, False)]
     assert np.max(np.abs(ray.angles - rewound)) < 10 * ray.newton_tol
+    # the guess carries the linearisation's response to the load change: one chord correction
+    # meets the tolerance (two without that term), against three for Newton from the predictor
+    assert iterations == [1, 3]
 
 
 def test_newton_stops_when_the_contraction_bounds_the_error_left_by_the_tolerance() -> None:

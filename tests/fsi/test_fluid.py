@@ -89,6 +89,18 @@ def test_projection_is_exact_and_idempotent(grid_name):
     assert np.all(u[2, 2:-2] == 0.1) and np.all(v[2:-2, 2] == 0.0) and np.all(v[2:-2, -3] == 0.0)
 
 
+def test_subtract_gradient_refuses_a_potential_of_another_shape():
+    """The gradient is subtracted in place by a compiled kernel that reads the grid's size
+    from ``phi``: a potential of the wrong shape is refused, not read past the fields."""
+    fluid = _random_channel_fluid(0, "uniform")
+    u, v = fluid.state.u.copy(), fluid.state.v.copy()
+    nx, ny = fluid.grid.shape
+    for shape in ((nx + 1, ny), (nx, ny - 1), (2, nx, ny)):
+        with pytest.raises(ValueError, match="phi must be"):
+            fluid.subtract_gradient(u, v, np.zeros(shape))
+    assert np.array_equal(u, fluid.state.u) and np.array_equal(v, fluid.state.v)
+
+
 @pytest.mark.parametrize("grid_name", CHANNEL_GRIDS)
 def test_steps_stay_divergence_free_and_conserve_mass(grid_name):
     fluid = _random_channel_fluid(1, grid_name)

@@ -299,9 +299,11 @@ def test_overwriting_the_prediction_gives_the_copys_result():
 
 
 def _light_plate_on_the_stretched_grid():
+    """A light plate with a non-symmetric mobility (so that ``C`` and ``C.T`` differ)."""
     fluid = small_channel("stretched")
     markers = Markers.build(fluid.grid, *plate(0.2, 21))
-    C = fluid.dt / 0.4 * np.eye(2 * markers.size)
+    n2 = 2 * markers.size
+    C = fluid.dt / 0.4 * (np.eye(n2) + 0.05 * np.random.default_rng(3).random((n2, n2)))
     kick = np.tile([0.0, 0.01], (markers.size, 1))
     return fluid, markers, C, kick
 
@@ -310,8 +312,9 @@ def test_the_compiled_corrections_are_the_python_loop():
     """Where the pressure solver's box operators exist (lines along x, a dense cross-stream
     basis: the fin-ray grid, and this stretched one), the defect correction runs as one
     compiled call (``ib._corrections``); it is the Python loop's operations in the same
-    order, calling the same LAPACK and BLAS routines, so the results agree to round-off
-    (bit for bit on the machines measured; BLAS may choose other kernels elsewhere)."""
+    order and the same LAPACK routines, so the results agree to round-off: bit for bit on the
+    machines measured, though its matrix products run in scipy's BLAS (numba's) where the
+    loop's run in numpy's, two builds that may differ in the last bits elsewhere."""
     fluid, markers, C, kick = _light_plate_on_the_stretched_grid()
     assert fluid.poisson.box_operators(markers.box[1]) is not None
     assert small_channel("uniform").poisson.box_operators(markers.box[1]) is None  # transforms
@@ -343,3 +346,42 @@ def test_a_coupling_that_fails_says_why_on_either_path(compiled):
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="not finite after 1 corrections"):
         StrongCoupling(fluid, compiled=compiled).solve(u, v, markers, bad, C)
+
+
+def test_without_compiled_lapack_scipys_wrappers_take_over(monkeypatch):
+    """Where LAPACK cannot be called from compiled code (``lapack.AVAILABLE`` False: scipy
+    without ``cython_lapack``, or numba's JIT disabled), the coupling factorises and solves
+    through scipy's wrappers and runs its Python loop: the same routines, the same result."""
+    from aptrl.solvers.fsi import lapack
+
+    fluid, markers, C, kick = _light_plate_on_the_stretched_grid()
+    u, v = fluid.predict()
+    fast = StrongCoupling(fluid, tolerance=1e-11).solve(u, v, markers, kick, C, initial_force=0.3 * kick)
+    monkeypatch.setattr(lapack, "AVAILABLE", False)
+    slow = StrongCoupling(fluid, tolerance=1e-11).solve(u, v, markers, kick, C, initial_force=0.3 * kick)
+    assert slow.iterations == fast.iterations
+    np.testing.assert_allclose(slow.force, fast.force, rtol=0, atol=1e-13 * np.max(np.abs(fast.force)))
+
+
+def test_the_compiled_lapack_calls_refuse_what_they_cannot_read():
+    """:func:`.lapack.getrf` / :func:`.lapack.getrs` agree with scipy's wrappers (pivots 1-based)
+    and refuse a row-major matrix, pivots of another width or a right-hand side of another
+    size instead of reading memory wrongly."""
+    import scipy.linalg
+
+    from aptrl.solvers.fsi import lapack
+
+    rng = np.random.default_rng(4)
+    M = rng.normal(size=(12, 12)) + 12 * np.eye(12)
+    b = rng.normal(size=12)
+    lu = np.asfortranarray(M)
+    piv, info = lapack.getrf(lu)
+    reference, reference_piv, _ = scipy.linalg.lapack.dgetrf(M)
+    assert info == 0 and np.array_equal(lu, reference) and np.array_equal(piv, reference_piv + 1)
+    x, info = lapack.getrs(lu, piv, b)
+    assert info == 0 and np.allclose(M @ x, b, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="column-major"):
+        lapack.getrf(np.ascontiguousarray(M))
+    for bad in ((lu, piv.astype(np.int64), b), (lu, piv, b[:-1]), (np.ascontiguousarray(lu), piv, b)):
+        with pytest.raises(ValueError, match="getrs"):
+            lapack.getrs(*bad)

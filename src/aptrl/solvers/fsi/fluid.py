@@ -628,6 +628,8 @@ class FluidSolver:
         if not (u.flags.c_contiguous and v.flags.c_contiguous):
             raise ValueError("subtract_gradient works in place: u and v must be C-contiguous")
         nx, ny = self.grid.shape
+        if phi.shape[-2:] != (nx, ny) or u.shape[:-2] != phi.shape[:-2]:
+            raise ValueError(f"phi must be (..., {nx}, {ny}) cell values matching u's batch, got {phi.shape}")
         # phi = 0 on an outlet face, half a cell beyond the last centre (in the kernel)
         gap = self._outlet_gap if self.bc.x[1] == "outlet" else 0.0
         if u.ndim == 2:

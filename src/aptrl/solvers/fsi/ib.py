@@ -99,6 +99,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+import scipy.linalg
 
 from . import lapack
 from .fluid import FluidSolver, G, _courant_rate_or_nan, _divergence
@@ -603,32 +604,49 @@ def all_finite(a):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _factorised_preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
-    """LU factors of ``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step),
-    formed column-major and factorised by LAPACK in one compiled call: the factors, the
-    1-based pivots and LAPACK's ``info`` (:func:`.lapack.getrf`)."""
+def _preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
+    """``M = dt A_1 + C + alpha I``, column-major as LAPACK reads it (the operations of
+    ``(dt * A_1 + C)`` and then ``M_ii += alpha``)."""
     n = unit_matrix.shape[0]
-    M = np.empty((n, n)).T  # column-major, as LAPACK reads it
+    M = np.empty((n, n)).T
     for j in range(n):
         for i in range(n):
             M[i, j] = dt * unit_matrix[i, j] + C[i, j]
     for i in range(n):
         M[i, i] += alpha
+    return M
+
+
+@numba.njit(cache=True)
+def _factorised_preconditioner(unit_matrix, dt, C, alpha):  # pragma: no cover
+    """LU factors of ``M = dt A_1 + C + alpha I`` (``A_1`` the fluid matrix per unit step),
+    formed column-major (:func:`_preconditioner`) and factorised by LAPACK in one compiled
+    call: the factors, the 1-based pivots and LAPACK's ``info`` (:func:`.lapack.getrf`)."""
+    M = _preconditioner(unit_matrix, dt, C, alpha)
     piv, info = lapack.getrf(M)
     return M, piv, info
 
 
 def _getrf(unit_matrix: np.ndarray, dt: float, C: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
-    """The factorised preconditioner (:func:`_factorised_preconditioner`); an exactly
-    singular ``M`` is left to the residual check to report."""
-    lu, piv, info = _factorised_preconditioner(unit_matrix, dt, C, alpha)
+    """The factorised preconditioner (:func:`_factorised_preconditioner`): column-major factors
+    and LAPACK's 1-based pivots, through scipy's wrapper where compiled LAPACK is not
+    available (:data:`.lapack.AVAILABLE`); an exactly singular ``M`` is left to the residual
+    check to report."""
+    if lapack.AVAILABLE:
+        lu, piv, info = _factorised_preconditioner(unit_matrix, dt, C, alpha)
+    else:
+        lu, piv, info = scipy.linalg.lapack.dgetrf(_preconditioner(unit_matrix, dt, C, alpha), overwrite_a=True)
+        piv = (piv + 1).astype(np.int32)  # scipy's wrapper returns them 0-based
     if info < 0:
         raise ValueError(f"dgetrf: illegal argument {-info}")
     return lu, piv
 
 
 def _getrs(lu: tuple[np.ndarray, np.ndarray], b: np.ndarray) -> np.ndarray:
-    x, info = lapack.getrs(lu[0], lu[1], b)
+    if lapack.AVAILABLE:
+        x, info = lapack.getrs(lu[0], lu[1], b)
+    else:
+        x, info = scipy.linalg.lapack.dgetrs(lu[0], lu[1] - 1, b)
     if info != 0:
         raise ValueError(f"dgetrs: illegal argument {-info}")
     return x
@@ -663,7 +681,11 @@ def _corrections(lu, piv, C, target, force, alpha, tolerance, max_iterations, u,
     ``scale`` the points' spreading factors, ``forward, backward, lower, upper, inv`` the box operators of
     :meth:`.PoissonSolver.box_operators`. Returns how it ended (:data:`CONVERGED`,
     :data:`NOT_CONVERGED`, :data:`NOT_FINITE`, :data:`SOLVE_FAILED`), the index of the last
-    correction, the last residual and the body velocity ``target - C force``.
+    correction (LAPACK's ``info`` after :data:`SOLVE_FAILED`), the last residual and the body
+    velocity ``target - C force``. It calls kernels of other modules (:mod:`.poisson`,
+    :mod:`.lapack`): numba's cache sees only this file's changes, so after editing those,
+    clear the cache (``__pycache__``) or the compiled loop runs their old code; the test
+    against the Python loop (``compiled=False``) would show it.
     """
     x0, x1, y0, y1 = box[0], box[1], box[2], box[3]
     # Markers.patch: the stencils relative to the box, and the u and v patches round it
@@ -682,7 +704,7 @@ def _corrections(lu, piv, C, target, force, alpha, tolerance, max_iterations, u,
     for iteration in range(max_iterations + 1):
         increment, info = lapack.getrs(lu, piv, slip)
         if info != 0:
-            return SOLVE_FAILED, iteration, residual, body
+            return SOLVE_FAILED, info, residual, body
         force += increment
         # the increment is a source on the box only: spread, differenced and added there
         div = _spread_on_patch(increment.reshape(-1, 2), scale, patch_first, kernel, u, v,
@@ -715,7 +737,8 @@ class StrongCoupling:
         regularisation: ``alpha`` in units of ``dt / (rho h)`` (module doc).
         compiled: run the correction loop as one compiled call (:func:`_corrections`) where
             the pressure solver's box operators allow it (:meth:`.PoissonSolver.box_operators`;
-            the fin-ray grid does); False keeps the loop in Python, step by step (the same
+            the fin-ray grid does) and compiled LAPACK is available (:data:`.lapack.AVAILABLE`);
+            False keeps the loop in Python, step by step (the same
             operations: the reference the compiled loop is tested against).
     """
 
@@ -842,7 +865,7 @@ class StrongCoupling:
             lu = _getrf(self._fluid_matrix, dt, C, alpha)
             self._lu, self._lu_key, self._lu_mobility = lu, key, mobility
         target = u_free.ravel()
-        operators = poisson.box_operators(ys) if self.compiled else None
+        operators = poisson.box_operators(ys) if self.compiled and lapack.AVAILABLE else None
         if operators is not None:  # the loop below in one compiled call
             dx, dy = markers.grid.core_spacing
             status, iteration, residual, body = _corrections(
@@ -855,7 +878,7 @@ class StrongCoupling:
                 return CoupledForce(fluid, u, v, phi_hat, force.reshape(-1, 2), body.reshape(-1, 2),
                                     residual, iteration, step_key)
             if status == SOLVE_FAILED:
-                raise ValueError("dgetrs: illegal argument")
+                raise ValueError(f"dgetrs: illegal argument {-iteration}")
             if status == NOT_FINITE:
                 raise ValueError(f"the coupled force is not finite after {iteration + 1} corrections"
                                  " (non-finite flow, body velocity or mobility)")

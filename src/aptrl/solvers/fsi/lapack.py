@@ -8,6 +8,13 @@ runs without returning to Python. Both routes call the same routines of the LAPA
 scipy ships (``scipy.linalg.cython_lapack``, found with numba's
 ``get_cython_function_address``), so the results are the same to the last bit.
 
+The routines are declared as external symbols, resolved when compiled code is linked, not as
+ctypes function objects: numba embeds a ctypes function's address in the code, so no kernel
+calling one could be cached. The symbols are registered on import, before any cached kernel
+loads. :data:`AVAILABLE` is False where they cannot be (scipy without ``cython_lapack``, or
+numba's JIT disabled, where an external function called from Python does nothing); callers
+then take scipy's Python wrappers (:func:`.ib._getrf`).
+
 Pivots follow LAPACK's convention (1-based ``int32``), not ``scipy.linalg.lapack.dgetrf``'s
 0-based one: use them only with :func:`getrs`.
 """
@@ -20,11 +27,22 @@ import numpy as np
 from numba import types
 from numba.extending import get_cython_function_address
 
-# The routines are declared as external symbols, resolved when compiled code is linked, not
-# as ctypes function objects (whose addresses numba would embed, so that no function calling
-# them could be cached): the symbols are registered on import, before any cached kernel loads.
-for _name in ("dgetrf", "dgetrs"):
-    llvmlite.binding.add_symbol(f"aptrl_{_name}", get_cython_function_address("scipy.linalg.cython_lapack", _name))
+
+def _register() -> bool:
+    if numba.config.DISABLE_JIT:
+        return False
+    try:
+        for name in ("dgetrf", "dgetrs"):
+            address = get_cython_function_address("scipy.linalg.cython_lapack", name)
+            llvmlite.binding.add_symbol(f"aptrl_{name}", address)
+    except (ImportError, ValueError, AttributeError):  # no cython_lapack, or not these routines
+        return False
+    return True
+
+
+#: whether :func:`getrf` and :func:`getrs` can run (module doc)
+AVAILABLE = _register()
+
 _p = types.voidptr
 # void dgetrf(int *m, int *n, double *a, int *lda, int *ipiv, int *info)
 _dgetrf = types.ExternalFunction("aptrl_dgetrf", types.void(_p, _p, _p, _p, _p, _p))
@@ -35,10 +53,12 @@ _NO_TRANSPOSE = ord("N")
 
 @numba.njit(cache=True)
 def getrf(a):  # pragma: no cover
-    """LU factors of the square column-major ``a`` in place (``a`` must be ``M.T`` of a C
-    array, or Fortran-ordered): returns the 1-based pivots and LAPACK's ``info`` (< 0: an
-    illegal argument; > 0: an exactly zero pivot, the factors are still complete)."""
+    """LU factors of the square column-major ``a`` in place (``a`` must be Fortran-ordered,
+    e.g. ``M.T`` of a C array): returns the 1-based ``int32`` pivots and LAPACK's ``info``
+    (< 0: an illegal argument; > 0: an exactly zero pivot, the factors are still complete)."""
     n = a.shape[0]
+    if a.shape[1] != n or not a.flags.f_contiguous:
+        raise ValueError("getrf: the matrix must be square and column-major (Fortran-ordered)")
     ints = np.array([n, n, n, 0], dtype=np.int32)  # m, n, lda, info
     piv = np.empty(n, dtype=np.int32)
     _dgetrf(ints[0:].ctypes, ints[1:].ctypes, a.ctypes, ints[2:].ctypes, piv.ctypes, ints[3:].ctypes)
@@ -50,7 +70,10 @@ def getrs(lu, piv, b):  # pragma: no cover
     """``x`` with ``M x = b`` from :func:`getrf`'s factors ``lu`` (column-major) and pivots;
     returns ``x`` (a new array) and LAPACK's ``info`` (< 0: an illegal argument)."""
     n = lu.shape[0]
-    x = b.copy()
+    if lu.shape[1] != n or not lu.flags.f_contiguous or piv.size != n or piv.itemsize != 4 or b.size != n:
+        raise ValueError("getrs: needs getrf's column-major factors, its int32 pivots and a right-hand "
+                         "side of their size")
+    x = np.ascontiguousarray(b).copy()
     trans = np.array([_NO_TRANSPOSE], dtype=np.uint8)
     ints = np.array([n, 1, n, n, 0], dtype=np.int32)  # n, nrhs, lda, ldb, info
     _dgetrs(trans.ctypes, ints[0:].ctypes, ints[1:].ctypes, lu.ctypes, ints[2:].ctypes, piv.ctypes,
