@@ -301,6 +301,20 @@ def _box_bounds(first):  # pragma: no cover
             min(lo[0, 1], lo[1, 1] - 1), max(hi[0, 1], hi[1, 1]) + 3)
 
 
+@numba.njit(cache=True)
+def _patch_of_box(first, x0, x1, y0, y1):  # pragma: no cover
+    """:attr:`Markers.patch` of the box ``x0:x1, y0:y1``: the stencils' first indices
+    relative to the box, and the sizes ``nux, nuy, nvx, nvy`` of the ``u`` and ``v`` patches
+    that start at its first cell (in the ghosted arrays) and hold every node the stencils
+    touch and every face the box's divergence reads."""
+    patch_first = first.copy()
+    for k in range(first.shape[0]):
+        for c in range(2):
+            patch_first[k, c, 0] -= x0
+            patch_first[k, c, 1] -= y0
+    return patch_first, x1 + 1 + 2 * G - x0, y1 + 2 * G - y0, x1 + 2 * G - x0, y1 + 1 + 2 * G - y0
+
+
 @dataclass(frozen=True, eq=False)
 class Markers:
     """Lagrangian points on the grid: their kernel stencils, and ``J`` and ``S``.
@@ -341,6 +355,11 @@ class Markers:
     def size(self) -> int:
         return self.points.shape[0]
 
+    def spreading_scale(self, factor: float) -> np.ndarray:
+        """Each point's weight in ``factor S``: ``ds_k factor / (dx dy)`` on the uniform core."""
+        dx, dy = self.grid.core_spacing
+        return self.weights * (factor / (dx * dy))
+
     def interpolate(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """``J u``: velocity ``(N, 2)`` at the points from ghosted ``u``, ``v``."""
         out = np.empty((self.size, 2))
@@ -360,9 +379,9 @@ class Markers:
         arrays whose divergence is :attr:`box` (every node the stencils touch is inside),
         and the stencils' first indices relative to them (for :meth:`spread_into_patch`)."""
         xs, ys = self.box
-        u_slices = slice(xs.start, xs.stop + 1 + 2 * G), slice(ys.start, ys.stop + 2 * G)
-        v_slices = slice(xs.start, xs.stop + 2 * G), slice(ys.start, ys.stop + 1 + 2 * G)
-        return u_slices, v_slices, self.first - np.array([xs.start, ys.start])[None, None, :]
+        x0, x1, y0, y1 = xs.start, xs.stop, ys.start, ys.stop
+        first, nux, nuy, nvx, nvy = _patch_of_box(self.first, x0, x1, y0, y1)
+        return (slice(x0, x0 + nux), slice(y0, y0 + nuy)), (slice(x0, x0 + nvx), slice(y0, y0 + nvy)), first
 
     def spread_into_patch(self, force: np.ndarray, factor: float, u: np.ndarray, v: np.ndarray,
                           inv_dx: np.ndarray, inv_dy: np.ndarray) -> np.ndarray:
@@ -371,9 +390,8 @@ class Markers:
         operations of spreading on patch-sized zero fields, the box's divergence and the patch's addition."""
         (ux, uy), (vx, vy), first = self.patch
         xs, ys = self.box
-        dx, dy = self.grid.core_spacing
-        scale = self.weights * (factor / (dx * dy))
-        return _spread_on_patch(np.ascontiguousarray(force, dtype=float), scale, first, self.kernel, u, v,
+        return _spread_on_patch(np.ascontiguousarray(force, dtype=float), self.spreading_scale(factor), first,
+                                self.kernel, u, v,
                                 ux.start, uy.start, ux.stop - ux.start, uy.stop - uy.start,
                                 vx.start, vy.start, vx.stop - vx.start, vy.stop - vy.start,
                                 inv_dx, inv_dy, xs.start, ys.start, xs.stop - xs.start, ys.stop - ys.start)
@@ -389,19 +407,17 @@ class Markers:
 
     def spread_into(self, force: np.ndarray, factor: float, u: np.ndarray, v: np.ndarray) -> None:
         """``u += factor S F`` on ghosted ``u, v`` in place."""
-        dx, dy = self.grid.core_spacing
-        scale = self.weights * (factor / (dx * dy))
-        _scatter(np.ascontiguousarray(force, dtype=float), scale, self.first, self.kernel, u, v)
+        _scatter(np.ascontiguousarray(force, dtype=float), self.spreading_scale(factor), self.first,
+                 self.kernel, u, v)
 
     def spread(self, force: np.ndarray, factor: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """``factor S F``: ghosted force-density fields (zero ghosts) from ``(N, 2)`` forces
         per unit length (N/m^2 per unit span; density in N/m^3 for ``factor = 1``)."""
         nx, ny = self.grid.shape
-        dx, dy = self.grid.core_spacing
         u = np.zeros((nx + 1 + 2 * G, ny + 2 * G))
         v = np.zeros((nx + 2 * G, ny + 1 + 2 * G))
-        scale = self.weights * (factor / (dx * dy))
-        _scatter(np.ascontiguousarray(force, dtype=float), scale, self.first, self.kernel, u, v)
+        _scatter(np.ascontiguousarray(force, dtype=float), self.spreading_scale(factor), self.first,
+                 self.kernel, u, v)
         return u, v
 
 
@@ -688,14 +704,7 @@ def _corrections(lu, piv, C, target, force, alpha, tolerance, max_iterations, u,
     against the Python loop (``compiled=False``) would show it.
     """
     x0, x1, y0, y1 = box[0], box[1], box[2], box[3]
-    # Markers.patch: the stencils relative to the box, and the u and v patches round it
-    patch_first = first.copy()
-    for k in range(first.shape[0]):
-        for c in range(2):
-            patch_first[k, c, 0] -= x0
-            patch_first[k, c, 1] -= y0
-    nux, nuy = x1 + 1 + 2 * G - x0, y1 + 2 * G - y0
-    nvx, nvy = x1 + 2 * G - x0, y1 + 1 + 2 * G - y0
+    patch_first, nux, nuy, nvx, nvy = _patch_of_box(first, x0, x1, y0, y1)  # Markers.patch
     zero = np.zeros(force.size)
     slip = target - C @ force - alpha * force - _points_velocity(
         u, v, phi_hat, box, backward, first, kernel, inv_cx, inv_cy)
@@ -867,11 +876,10 @@ class StrongCoupling:
         target = u_free.ravel()
         operators = poisson.box_operators(ys) if self.compiled and lapack.AVAILABLE else None
         if operators is not None:  # the loop below in one compiled call
-            dx, dy = markers.grid.core_spacing
             status, iteration, residual, body = _corrections(
                 lu[0], lu[1], np.ascontiguousarray(C, dtype=float), np.ascontiguousarray(target, dtype=float),
                 force, alpha, self.tolerance, self.max_iterations, u, v, phi_hat, markers.first,
-                markers.kernel, markers.weights * (scale / (dx * dy)),
+                markers.kernel, markers.spreading_scale(scale),
                 np.array([xs.start, xs.stop, ys.start, ys.stop]), fluid.inv_dx, fluid.inv_dy,
                 fluid.inv_cx, fluid.inv_cy, *operators)
             if status == CONVERGED:
