@@ -430,7 +430,7 @@ def test_rewind_keeps_the_linearisation_as_the_next_steps_start(monkeypatch) -> 
     solve = finray._advanced_step
 
     def spy(*args):
-        calls.append((bool(args[14]), bool(args[19])))  # (predictor start, chord)
+        calls.append((bool(args[14]), not args[14]))  # (predictor start, chord: the kernel's "not predict")
         result = solve(*args)
         iterations.append(int(result[4]))
         return result

@@ -758,12 +758,14 @@ def _linearised_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gam
 
 @njit(cache=True, error_model="numpy")
 def _advanced_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2,
-                   beta_dt2, c_v, c_a, predict, lin_angles, angles_per_load, lin_load, load, chord, lu, piv,
+                   beta_dt2, c_v, c_a, predict, lin_angles, angles_per_load, lin_load, lu, piv, load,
                    h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta, offset, tol, max_iter,
                    root_pos, root_vel, root_angular_velocity, offset_rate):
-    """The compiled part of :meth:`BilaminarRay.step` in one call: the linearisation's guess
-    of the angles (unless ``predict``), the step (:func:`_alpha_step`; a chord on ``lu, piv``
-    with ``chord``), the node kinematics and the root reactions at its end. Returns (theta,
+    """The compiled part of :meth:`BilaminarRay.step` in one call: unless ``predict``, the
+    guess of the angles by the last mobility() (``lin_angles``, ``angles_per_load`` about
+    ``lin_load``) and a chord Newton on its tangent's factors ``lu, piv``; with ``predict``,
+    full Newton from the predictor (the linearisation's arguments unused) (:func:`_alpha_step`);
+    then the node kinematics and the root reactions at its end. Returns (theta,
     omega, acc, aux, Newton's iterations and error bound, positions, velocities,
     accelerations, root force, moment, offset force, power); the caller raises if Newton
     failed."""
@@ -772,8 +774,8 @@ def _advanced_step(theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma
         guess = lin_angles - theta_n + angles_per_load @ (load - lin_load).ravel()
     theta, omega, acc, aux, iterations, norm, _, _ = _alpha_step(
         theta_n, omega_n, acc_n, aux_n, dt, beta_dt, aux_ratio, gamma, am, af, half_dt2, beta_dt2, c_v, c_a,
-        predict, guess, chord, lu, piv, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta, offset,
-        tol, max_iter)
+        predict, guess, not predict, lu, piv, h, mass, force, root_acc, c_bend, c_clamp, shear_h, d, beta,
+        offset, tol, max_iter)
     positions, velocities, accelerations = _node_kinematics(theta, omega, acc, h, root_pos, root_vel, root_acc)
     force_root, moment, offset_force, power = _root_reactions(
         mass, accelerations, force, theta, beta, offset, d, c_clamp, shear_h, root_vel, root_angular_velocity,
@@ -983,18 +985,16 @@ class BilaminarRay:
         # factors (a chord iteration: the load, and so the tangent, differ little; same
         # tolerance); otherwise full Newton from the predictor
         lin = self._linearisation
-        if not (lin is not None and lin.dt == dt and lin.root is root and lin.offset == offset
+        if (lin is not None and lin.dt == dt and lin.root is root and lin.offset == offset
                 and lin.step_count == self.step_count):
-            lin = None
+            guess = (False, lin.angles, lin.angles_per_load, lin.load, lin.lu, lin.piv)
+        else:  # arrays of the kernel's types, unused
+            guess = (True, self.angles, self._no_lu, load, self._no_lu, self._no_piv)
         offset_rate = (offset - self._offset) / dt
         (theta, omega, acc, aux, iterations, norm, positions, velocities, accelerations, force_root, moment,
          offset_force, power) = _advanced_step(
-            self.angles, self.angular_velocities, self._acc, self._aux, *self._integrator(dt), lin is None,
-            self.angles if lin is None else lin.angles, self._no_lu if lin is None else lin.angles_per_load,
-            load if lin is None else lin.load, load, lin is not None, self._no_lu if lin is None else lin.lu,
-            self._no_piv if lin is None else lin.piv, self.element_length, self._mass, force,
-            np.asarray(root.acceleration, dtype=float), self._c_bend, self._c_clamp, self._shear_h, self._d,
-            float(root.angle), offset, self.newton_tol, self.max_newton_iterations,
+            self.angles, self.angular_velocities, self._acc, self._aux, *self._integrator(dt), *guess, load,
+            *self._equations(force, root, offset), self.newton_tol, self.max_newton_iterations,
             np.asarray(root.position, dtype=float), np.asarray(root.velocity, dtype=float),
             float(root.angular_velocity), float(offset_rate))
         self._check_newton(dt, iterations, norm)
@@ -1031,10 +1031,8 @@ class BilaminarRay:
         load_ref = np.array(load_ref, dtype=float)  # a copy: the linearisation keeps it
         u_free, coupling, theta, angles_per_load, lu, piv, iterations, norm = _linearised_step(
             self.angles, self.angular_velocities, self._acc, self._aux, *self._integrator(dt), self._no_lu,
-            self._no_piv, self.element_length, self._mass, force, np.asarray(root.acceleration, dtype=float),
-            self._c_bend, self._c_clamp, self._shear_h, self._d, float(root.angle), offset, self.newton_tol,
-            self.max_newton_iterations, self.weights, np.asarray(root.position, dtype=float),
-            np.asarray(root.velocity, dtype=float), load_ref)
+            self._no_piv, *self._equations(force, root, offset), self.newton_tol, self.max_newton_iterations,
+            self.weights, np.asarray(root.position, dtype=float), np.asarray(root.velocity, dtype=float), load_ref)
         self._check_newton(dt, iterations, norm)
         # the linearisation also predicts the angles of a step under a nearby load: step()
         # starts its Newton iteration there (one correction instead of two; same solution)
@@ -1151,23 +1149,14 @@ class BilaminarRay:
         return dt, epsilon * self.params.length, self._check_load(load)
 
     def _assemble(self, theta, omega, acc, c_v, c_a, force, root, offset):
-        return _residual_and_tangent(
-            theta,
-            omega,
-            acc,
-            c_v,
-            c_a,
-            self.element_length,
-            self._mass,
-            force,
-            np.asarray(root.acceleration, dtype=float),
-            self._c_bend,
-            self._c_clamp,
-            self._shear_h,
-            self._d,
-            float(root.angle),
-            offset,
-        )
+        return _residual_and_tangent(theta, omega, acc, c_v, c_a, *self._equations(force, root, offset))
+
+    def _equations(self, force: np.ndarray, root: RootState, offset: float) -> tuple:
+        """The equations of motion's data in the kernels' order (element length, masses, nodal
+        loads, root acceleration, bending, clamp and shear constants, separation, root angle,
+        offset), for :func:`_residual_and_tangent` and :func:`_alpha_step`."""
+        return (self.element_length, self._mass, force, np.asarray(root.acceleration, dtype=float),
+                self._c_bend, self._c_clamp, self._shear_h, self._d, float(root.angle), offset)
 
     def _integrator(self, dt: float) -> tuple[float, ...]:
         """The generalized-alpha scalars of a step ``dt`` in :func:`_alpha_step`'s order (dt,
