@@ -632,13 +632,10 @@ class FluidSolver:
             raise ValueError(f"phi must be (..., {nx}, {ny}) cell values matching u's batch, got {phi.shape}")
         # phi = 0 on an outlet face, half a cell beyond the last centre (in the kernel)
         gap = self._outlet_gap if self.bc.x[1] == "outlet" else 0.0
-        if u.ndim == 2:
-            _subtract_gradient(u, v, phi, self.inv_cx, self.inv_cy, gap)
-        else:
-            ub, vb = u.reshape(-1, *u.shape[-2:]), v.reshape(-1, *v.shape[-2:])
-            phib = phi.reshape(-1, nx, ny)
-            for b in range(ub.shape[0]):
-                _subtract_gradient(ub[b], vb[b], phib[b], self.inv_cx, self.inv_cy, gap)
+        ub, vb = u.reshape(-1, *u.shape[-2:]), v.reshape(-1, *v.shape[-2:])
+        phib = phi.reshape(-1, nx, ny)
+        for b in range(ub.shape[0]):
+            _subtract_gradient(ub[b], vb[b], phib[b], self.inv_cx, self.inv_cy, gap)
         if self.bc.x[0] == "periodic":
             wrap = (phi[..., 0, :] - phi[..., -1, :]) / (self.xv[G] - self.xv[G - 1])
             u[..., G, G:-G] -= wrap
