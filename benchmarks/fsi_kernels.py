@@ -34,6 +34,7 @@ from aptrl.machine import cpu_summary  # noqa: E402
 from aptrl.provenance import git_commit  # noqa: E402
 from aptrl.solvers.fsi.simulation import FinRaySimulation  # noqa: E402
 from fsi_paired import base_package  # noqa: E402  (benchmarks/ is this script's path)
+from fsi_parts import paired  # noqa: E402
 from fsi_step import RESULTS, case_simulation  # noqa: E402
 
 
@@ -140,18 +141,11 @@ def main() -> None:
             call_a(), call_b()  # compile (or load from the cache) before timing
             scale = max(float(np.max(np.abs(a))) for a in out_a)
             difference = max(float(np.max(np.abs(a - b))) for a, b in zip(out_a, out_b, strict=True))
-            times: dict[str, list[float]] = {"base": [], "checkout": []}
-            for r in range(args.rounds):
-                order = (("base", call_a), ("checkout", call_b))
-                for side, call in order if r % 2 == 0 else order[::-1]:
-                    start = time.perf_counter()
-                    for _ in range(args.calls):
-                        call()
-                    times[side].append((time.perf_counter() - start) / args.calls)
-            ratios = np.array(times["checkout"]) / np.array(times["base"])
+            # alternating blocks, the base first in the even ones, wall time per call
+            blocks = paired(call_a, call_b, args.rounds, args.calls, clock=time.perf_counter)
+            ratios = np.array(blocks["b_s"]) / np.array(blocks["a_s"])
             results[name] = {
-                "base_us": 1e6 * float(np.median(times["base"])),
-                "checkout_us": 1e6 * float(np.median(times["checkout"])),
+                "base_us": blocks["a_us_median"], "checkout_us": blocks["b_us_median"],
                 "ratio_median": float(np.median(ratios)), "ratio_min": float(ratios.min()),
                 "ratio_max": float(ratios.max()),
                 "bit_identical": all(np.array_equal(a, b) for a, b in zip(out_a, out_b, strict=True)),

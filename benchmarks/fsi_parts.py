@@ -32,6 +32,7 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -46,19 +47,22 @@ def offset(k: int, dt: float) -> float:  # the best-thrust sinusoid
     return case_offset("best_thrust", k, dt)
 
 
-def paired(a, b, blocks: int, repeat: int) -> dict:
-    """CPU time per call of ``a`` and ``b`` in alternating blocks of ``repeat`` calls."""
+def paired(a, b, blocks: int, repeat: int, clock: Callable[[], float] = time.process_time) -> dict:
+    """Time per call of ``a`` and ``b`` (``clock``: CPU time by default) in alternating blocks
+    of ``repeat`` calls, ``a`` first in the even blocks: the medians, the paired ratios a / b,
+    and every block's time per call (``a_s``, ``b_s``; also used by ``fsi_kernels.py``)."""
     times: dict[str, list[float]] = {"a": [], "b": []}
     for k in range(blocks):
         for name, f in (("a", a), ("b", b)) if k % 2 == 0 else (("b", b), ("a", a)):
-            start = time.process_time()
+            start = clock()
             for _ in range(repeat):
                 f()
-            times[name].append((time.process_time() - start) / repeat)
+            times[name].append((clock() - start) / repeat)
     ta, tb = np.array(times["a"]), np.array(times["b"])
     return {"a_us_median": 1e6 * float(np.median(ta)), "b_us_median": 1e6 * float(np.median(tb)),
             "paired_ratio_median": float(np.median(ta / tb)),
-            "paired_ratio_quartiles": [float(q) for q in np.quantile(ta / tb, [0.25, 0.75])]}
+            "paired_ratio_quartiles": [float(q) for q in np.quantile(ta / tb, [0.25, 0.75])],
+            "a_s": times["a"], "b_s": times["b"]}
 
 
 def cfl_check(sim: FinRaySimulation, blocks: int) -> dict:
