@@ -1,0 +1,107 @@
+"""What calling compiled code from Python costs, and the 82 x 82 coupling LU two ways (issue 12).
+
+    python benchmarks/numba_calls.py            # ~20 s
+
+The fin-ray step is a sequence of numba calls from Python; what a call costs besides its work
+decides which fusions pay (docs/fsi.md, "The remaining lever"). Measured, each in a tight loop
+after a warm-up call (wall time per call, median of 5 blocks):
+
+* ``dispatch``: an empty compiled function with 1, 8 and 26 array or float arguments;
+* ``returned arrays``: one that returns three copies of a 40-vector, against one returning a
+  float (numba boxes each returned array, unpickling its type);
+* ``coupling LU``: LAPACK's ``dgetrf`` from compiled code (:mod:`aptrl.solvers.fsi.lapack`,
+  what the coupling uses) against the ray's own compiled LU (``finray._lu_factor``) on a
+  diagonally dominant 82 x 82 matrix, the coupling's size, and on 40 x 40, the ray's.
+
+Writes ``benchmarks/results/numba_calls.json``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"  # one core, as an env worker runs
+
+import json  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
+from aptrl.machine import cpu_summary  # noqa: E402
+from aptrl.provenance import git_commit  # noqa: E402
+from aptrl.solvers.fsi import finray, lapack  # noqa: E402
+from fsi_step import RESULTS  # noqa: E402  (benchmarks/ is this script's path)
+
+
+@numba.njit
+def _one(a):  # pragma: no cover
+    return 0.0
+
+
+@numba.njit
+def _eight(a, b, c, d, e, f, g, h):  # pragma: no cover
+    return 0.0
+
+
+@numba.njit
+def _twenty_six(a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15, a16, a17,
+                a18, a19, a20, a21, a22, a23, a24, a25):  # pragma: no cover
+    return 0.0
+
+
+@numba.njit
+def _three_arrays(a):  # pragma: no cover
+    return a.copy(), a.copy(), a.copy()
+
+
+@numba.njit
+def _three_copies_one_float(a):  # pragma: no cover
+    b, c, d = a.copy(), a.copy(), a.copy()
+    return b[0] + c[0] + d[0]
+
+
+def per_call_us(call: Callable[[], object], calls: int = 20000, blocks: int = 5) -> float:
+    call()  # compile before timing
+    times = []
+    for _ in range(blocks):
+        start = time.perf_counter()
+        for _ in range(calls):
+            call()
+        times.append((time.perf_counter() - start) / calls)
+    return 1e6 * float(np.median(times))
+
+
+def lu_us(n: int) -> dict:
+    matrix = np.random.default_rng(0).standard_normal((n, n)) + n * np.eye(n)
+
+    def own() -> None:
+        finray._lu_factor(matrix.copy())
+
+    def with_lapack() -> None:
+        lapack.getrf(np.asfortranarray(matrix))
+
+    return {"lapack_us": per_call_us(with_lapack, 2000), "ray_lu_us": per_call_us(own, 2000)}
+
+
+def main() -> None:
+    x = np.zeros(40)
+    mixed = [x] * 18 + [1.0] * 8
+    result = {
+        "meta": {"cpu": cpu_summary(), "git_commit": git_commit(), "command": "python benchmarks/numba_calls.py"},
+        "dispatch_us": {"1 array": per_call_us(lambda: _one(x)),
+                        "8 arrays": per_call_us(lambda: _eight(*[x] * 8)),
+                        "18 arrays + 8 floats": per_call_us(lambda: _twenty_six(*mixed))},
+        "returned_arrays_us": {"3 arrays returned": per_call_us(lambda: _three_arrays(x)),
+                               "3 copies, a float returned": per_call_us(lambda: _three_copies_one_float(x))},
+        "coupling_lu": {"82 x 82": lu_us(82), "40 x 40": lu_us(40)} if lapack.AVAILABLE else None,
+    }
+    print(json.dumps(result, indent=1))
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "numba_calls.json").write_text(json.dumps(result, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
