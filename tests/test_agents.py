@@ -198,6 +198,23 @@ def test_flat_weights_are_a_cpu_float32_vector_and_checked_on_load() -> None:
         agent.act(np.zeros(OBS_DIM))
 
 
+
+def test_loading_weights_copies_them_into_the_actors_own_parameters() -> None:
+    """A loaded actor keeps its parameter tensors (their storage, hence their device, and any
+    optimiser's references) and shares no memory with the vector it was given."""
+    agent = small_agent("sac", seed=3)
+    actor = agent.actor_spec().build()
+    storage = [p.data_ptr() for p in actor.parameters()]
+    flat = agent.actor_flat_weights()
+    actor.load_flat_weights(flat)
+    assert [p.data_ptr() for p in actor.parameters()] == storage
+    obs = np.random.default_rng(1).normal(size=(4, OBS_DIM))
+    before = actor.act(obs, deterministic=True)
+    flat[:] = 0.0  # the caller reuses its buffer
+    assert np.array_equal(actor.act(obs, deterministic=True), before)
+    actor.load_flat_weights(torch.as_tensor(agent.actor_flat_weights(), dtype=torch.float64))
+    assert np.array_equal(actor.act(obs, deterministic=True), before)  # cast to the actor's dtype
+
 # ----------------------------------------------------------------------------- algorithm details
 
 

@@ -95,14 +95,23 @@ class Actor(nn.Module, ABC):
         flat = nn.utils.parameters_to_vector(self.parameters()).detach().cpu()
         return flat.numpy().astype(np.float32)
 
-    def load_flat_weights(self, flat: np.ndarray) -> None:
-        """Load a vector produced by :meth:`flat_weights` of an actor of the same spec."""
-        vec = torch.as_tensor(np.asarray(flat, dtype=np.float32))
-        n = sum(p.numel() for p in self.parameters())
+    def load_flat_weights(self, flat: np.ndarray | torch.Tensor) -> None:
+        """Load a vector produced by :meth:`flat_weights` of an actor of the same spec.
+
+        The values are copied into the existing parameters, so each stays on its device (a
+        CUDA learner's actor stays on the GPU) and shares no memory with ``flat``, which the
+        caller may reuse; ``nn.utils.vector_to_parameters`` would make every parameter a view
+        of ``flat`` on its device instead."""
+        vec = torch.as_tensor(flat).reshape(-1)
+        params = list(self.parameters())
+        n = sum(p.numel() for p in params)
         if vec.numel() != n:
             raise ValueError(f"weight vector has {vec.numel()} values, actor needs {n}")
         with torch.no_grad():
-            nn.utils.vector_to_parameters(vec, self.parameters())
+            offset = 0
+            for p in params:
+                p.copy_(vec[offset:offset + p.numel()].view_as(p))  # copy_ casts dtype and device
+                offset += p.numel()
 
 
 @dataclass(frozen=True)

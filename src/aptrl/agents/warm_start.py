@@ -39,15 +39,9 @@ def start_actor_from(agent: Any, path: str | Path) -> dict[str, Any]:
     if differ:
         raise ValueError(f"agent.init_actor {file}: an actor of another architecture: {', '.join(differ)}")
     flat = content["weights"].to(torch.float32)
-    actors = [agent.actor] + ([agent.actor_target] if hasattr(agent, "actor_target") else [])
-    for actor in actors:
-        params = list(actor.parameters())
-        if flat.numel() != sum(p.numel() for p in params):
-            raise ValueError(f"agent.init_actor {file}: {flat.numel()} weights, the actor has "
-                             f"{sum(p.numel() for p in params)}")
-        offset = 0
-        with torch.no_grad():
-            for p in params:  # copy_ keeps each parameter on the learner's device
-                p.copy_(flat[offset:offset + p.numel()].view_as(p))
-                offset += p.numel()
+    for actor in [agent.actor] + ([agent.actor_target] if hasattr(agent, "actor_target") else []):
+        try:
+            actor.load_flat_weights(flat)  # copies, so each parameter keeps the learner's device
+        except ValueError as exc:
+            raise ValueError(f"agent.init_actor {file}: {exc}") from exc
     return content
