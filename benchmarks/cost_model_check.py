@@ -23,6 +23,7 @@ machine's cores shared by workers and learner; it compares them with each run's 
 seconds per interaction (after start-up). A hit is within ``--tolerance`` (20 %). What the
 ST run took beyond the model's steps and updates is the lock-step hand-over per iteration
 (``st_handover_s``); SPT-2 is also predicted with it (``from_st_with_handover``).
+``--reuse`` keeps the finished runs of an earlier call in ``--runs`` and makes the rest.
 
     python benchmarks/cost_model_check.py [--seconds 60] [--runs /work/runs/cost_model_check]
 
@@ -143,6 +144,7 @@ def main() -> None:
     p.add_argument("--regimes", default="learner,balanced,env")
     p.add_argument("--runs", default="/work/runs/cost_model_check")
     p.add_argument("--name", default="cost_model_check", help="results/NAME.json")
+    p.add_argument("--reuse", action="store_true", help="keep the finished runs in --runs; make the rest")
     args = p.parse_args()
     runs = Path(args.runs)
     cores = float(usable_cores())
@@ -159,8 +161,13 @@ def main() -> None:
         loads: dict[str, list[float]] = {}
         for strategy, workers in STRATEGIES:
             label = f"{strategy}{workers if strategy != 'st' else ''}"
+            folder = runs / f"{name}-{label}"
             before = list(os.getloadavg())
-            run(config_of(regime, strategy, workers, args.seconds), runs / f"{name}-{label}")
+            status = folder / "status.json"
+            if args.reuse and status.exists() and '"finished"' in status.read_text():
+                print(f"  {folder.name}: reused", flush=True)
+            else:
+                run(config_of(regime, strategy, workers, args.seconds), folder)
             loads[label] = before + list(os.getloadavg())
             try:
                 measured[label] = measure_run(runs / f"{name}-{label}", skip_s=SKIP_S)

@@ -122,3 +122,39 @@ def test_carry_runs_packs_unpublished_runs_whole_and_a_published_gslf_run_kept_o
     (tmp_path / "bin" / "python3").chmod(0o755)
     done = subprocess.run(["bash", str(script)], env=broken, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and "cannot ask whether" in done.stderr
+
+
+def test_screen_finray_builds_each_variants_run_and_skips_finished_ones(tmp_path):
+    """Each screening variant trains with its own options on top of the shared setup (an
+    ``aptrl`` stand-in records the command lines), a finished run is skipped, and an unknown
+    variant is refused by name."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    log = tmp_path / "calls.jsonl"
+    fake = bin_dir / "aptrl"
+    fake.write_text(f"#!{sys.executable}\nimport json, sys\n"
+                    f"open({str(log)!r}, 'a').write(json.dumps(sys.argv[1:]) + '\\n')\n")
+    fake.chmod(0o755)
+    runs = tmp_path / "runs"
+    (runs / "scr-paper-s0").mkdir(parents=True)
+    (runs / "scr-paper-s0" / "status.json").write_text(json.dumps({"state": "finished"}))
+    env = {**_env(runs), "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "BUDGET": "600"}
+    done = subprocess.run(["bash", str(SCRIPTS / "screen_finray.sh"), "paper", "ext", "clone-s2", "extfilt"],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "paper finished already" in done.stdout
+    calls = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [c[0] for c in calls] == ["train"] * 3
+    for call in calls:
+        assert call[1] == "finray" and call[call.index("--reward") + 1] == "dinkelbach"
+        assert call[call.index("--interactions") + 1] == "600"
+        assert json.loads(call[call.index("--env-kwargs") + 1])["observation"] == "extended"
+    ext, clone, filt = calls
+    assert ext[ext.index("--out") + 1] == str(runs / "scr-ext-s0") and "--agent.init-actor" not in ext
+    assert clone[clone.index("--seed") + 1] == "2" and clone[clone.index("--out") + 1] == str(runs / "scr-clone-s2")
+    assert Path(clone[clone.index("--agent.init-actor") + 1]).is_file()  # the extended-observation clone
+    assert clone[clone.index("--agent.target-entropy-per-dim") + 1] == "-3"
+    assert json.loads(filt[filt.index("--env-kwargs") + 1])["action_filter"] == {"kind": "lowpass", "beta": 0.1}
+    done = subprocess.run(["bash", str(SCRIPTS / "screen_finray.sh"), "bogus"], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2 and "unknown variant in bogus" in done.stdout
