@@ -484,3 +484,33 @@ def test_paper_table_names_each_seeds_machine_when_they_differ():
     assert _where(two) == "seed 0: 2.0 h, host vm, CPU not recorded; seed 1: ?, AMD EPYC"
     one["per_run"][1]["wall_time"] = float("nan")  # a time missing: each seed's own, not a mean
     assert _where(one) == "seed 0: 2.0 h, AMD EPYC; seed 1: ?, AMD EPYC"
+
+
+def test_a_run_with_options_beyond_the_papers_setup_is_its_own_variant():
+    """The paper's GSLF row pools only runs of its setup: the extended observation, an action
+    filter, another or a decaying target entropy, a fixed temperature or an actor started from
+    a policy each make a run a variant of its own, named by them."""
+    from types import SimpleNamespace
+
+    from aptrl.analysis.paper import PAPER_VARIANTS, Outcome, options_of
+
+    paper = {"reward": "gslf", "env_kwargs": {}, "agent": {"autotune_alpha": True, "target_entropy_per_dim": -1.0,
+                                                           "target_entropy_final": -1.0, "init_actor": ""}}
+    assert options_of(paper) == []
+    ext = {**paper, "env_kwargs": {"observation": "extended",
+                                   "action_filter": {"kind": "lowpass", "beta": 0.1}},
+           "agent": {**paper["agent"], "target_entropy_per_dim": -3.0,
+                     "init_actor": "/x/benchmarks/results/finray_clone_actor_extended.pt"}}
+    assert options_of(ext) == ["observation extended", "action filter lowpass beta 0.1",
+                               "target entropy -3 per dim", "actor from finray_clone_actor_extended.pt"]
+    decaying = {**paper, "agent": {**paper["agent"], "target_entropy_final": -4.0, "target_entropy_decay_updates": 600}}
+    assert options_of(decaying) == ["target entropy -1 to -4 per dim over 600 updates"]
+    assert options_of({**paper, "agent": {"autotune_alpha": False, "alpha": 0.01}}) == ["fixed alpha 0.01"]
+
+    def variant(config):  # Outcome.variant reads the loaded run's config only
+        return Outcome.variant.fget(SimpleNamespace(run=SimpleNamespace(config=config)))
+
+    assert variant(paper) == "gslf" and variant(paper) in PAPER_VARIANTS
+    assert variant(ext) == ("gslf; observation extended, action filter lowpass beta 0.1, target entropy -3 per dim, "
+                            "actor from finray_clone_actor_extended.pt")
+    assert variant(ext) not in PAPER_VARIANTS

@@ -115,9 +115,12 @@ class Outcome:
     @property
     def variant(self) -> str:
         """The reward schedule the run trained with (``thrust``, ``gslf``, or an alternative
-        such as ``efficiency_increment`` or ``gs:0,lf:plateau``): seeds are pooled only
-        within one, so an alternative never enters the paper's GSLF row."""
-        return str(self.run.config.get("reward") or (self.run.config.get("env_kwargs") or {}).get("reward", "thrust"))
+        such as ``efficiency_increment`` or ``gs:0,lf:plateau``) and any option beyond the
+        paper's setup (:func:`options_of`), as ``"gslf; observation extended"``: seeds are
+        pooled only within one, so an alternative never enters the paper's rows."""
+        reward = str(self.run.config.get("reward") or (self.run.config.get("env_kwargs") or {}).get("reward", "thrust"))
+        options = options_of(self.run.config)
+        return f"{reward}; {', '.join(options)}" if options else reward
 
     @property
     def wall_time(self) -> float:
@@ -133,6 +136,35 @@ class Outcome:
     @property
     def final_interactions(self) -> int:
         return int(self.run.status.get("interactions", self.interactions[-1] if self.interactions else 0))
+
+
+def options_of(config: dict[str, Any]) -> list[str]:
+    """The options of a fin-ray run's config that the paper's setup does not use (the
+    efficiency options of ``docs/numerics/efficiency-study.md``), each as a short label:
+    the extended observation, an action filter, a target entropy other than -1 per dimension
+    or one that decays, a fixed temperature, an actor started from a policy."""
+    env = config.get("env_kwargs") or {}
+    agent = config.get("agent") or {}
+    out = []
+    if env.get("observation", "paper") != "paper":
+        out.append(f"observation {env['observation']}")
+    if env.get("action_filter"):
+        f = env["action_filter"]
+        parts = [str(f.get("kind", "?"))] + [f"{k} {v}" for k, v in sorted(f.items()) if k != "kind"]
+        out.append("action filter " + " ".join(parts))
+    if not agent.get("autotune_alpha", True):
+        out.append(f"fixed alpha {agent.get('alpha')}")
+    else:
+        start = float(agent.get("target_entropy_per_dim", -1.0))
+        final = float(agent.get("target_entropy_final", start))
+        decay = int(agent.get("target_entropy_decay_updates", 0) or 0)
+        if decay > 0 and final != start:
+            out.append(f"target entropy {start:g} to {final:g} per dim over {decay} updates")
+        elif start != -1.0:
+            out.append(f"target entropy {start:g} per dim")
+    if agent.get("init_actor"):
+        out.append(f"actor from {Path(str(agent['init_actor'])).name}")
+    return out
 
 
 def _start_label(options: dict[str, Any], env_kwargs: dict[str, Any]) -> str:
