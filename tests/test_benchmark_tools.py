@@ -148,3 +148,30 @@ def test_ks_peers_decides_bf16_by_the_paired_test() -> None:
     """bf16 against fp32 over five seeds whose luck both precisions share: the paired test on
     the area under return against updates finds the loss and that it is within fp32's spread."""
     _run_from_the_checkout(_KS_BF16)
+
+
+_HARMONIC = """
+import sys, math
+sys.path.insert(0, "benchmarks")
+import numpy as np
+from finray_harmonic import first_harmonic
+tau, f = 0.05, 1.25
+t = tau * np.arange(1, 81)
+eps = 2e-4 + 1.4e-3 * np.sin(2 * math.pi * f * t + math.radians(45.0))
+eps[:20] = 0.0  # a start the fit leaves out
+fit = first_harmonic(eps, tau, f)
+assert abs(fit["amplitude"] - 1.4e-3) < 1e-12 and abs(fit["phi_deg"] - 45.0) < 1e-8, fit
+assert abs(fit["mean"] - 2e-4) < 1e-12 and fit["residual_rms"] < 1e-12
+noisy = eps + 1e-4 * np.random.default_rng(0).standard_normal(80)
+rough = first_harmonic(noisy, tau, f)
+assert abs(rough["amplitude"] - 1.4e-3) < 1e-4 and 0.5e-4 < rough["residual_rms"] < 1.5e-4, rough
+late = first_harmonic(-1.4e-3 * np.sin(2 * math.pi * f * t), tau, f)
+assert abs(late["phi_deg"] - 180.0) < 1e-8  # a phase in 0-360
+print("ok")
+"""
+
+
+def test_finray_harmonic_recovers_a_sinusoids_amplitude_and_phase() -> None:
+    """The first-harmonic fit of a policy's offsets: exact on a sinusoid past the start it
+    skips, and the residual's rms measures the jitter."""
+    _run_from_the_checkout(_HARMONIC)
