@@ -500,9 +500,10 @@ def test_a_run_with_options_beyond_the_papers_setup_is_its_own_variant():
     ext = {**paper, "env_kwargs": {"observation": "extended",
                                    "action_filter": {"kind": "lowpass", "beta": 0.1}},
            "agent": {**paper["agent"], "target_entropy_per_dim": -3.0,
-                     "init_actor": "/x/benchmarks/results/finray_clone_actor_extended.pt"}}
+                     "init_actor": "/x/benchmarks/results/finray_clone_actor_extended.pt", "actor_warmup_updates": 500}}
     assert options_of(ext) == ["observation extended", "action filter lowpass beta 0.1",
-                               "target entropy -3 per dim", "actor from finray_clone_actor_extended.pt"]
+                               "target entropy -3 per dim", "actor from finray_clone_actor_extended.pt",
+                               "actor warm-up 500 updates"]
     decaying = {**paper, "agent": {**paper["agent"], "target_entropy_final": -4.0, "target_entropy_decay_updates": 600}}
     assert options_of(decaying) == ["target entropy -1 to -4 per dim over 600 updates"]
     assert options_of({**paper, "agent": {"autotune_alpha": False, "alpha": 0.01}}) == ["fixed alpha 0.01"]
@@ -512,5 +513,5 @@ def test_a_run_with_options_beyond_the_papers_setup_is_its_own_variant():
 
     assert variant(paper) == "gslf" and variant(paper) in PAPER_VARIANTS
     assert variant(ext) == ("gslf; observation extended, action filter lowpass beta 0.1, target entropy -3 per dim, "
-                            "actor from finray_clone_actor_extended.pt")
+                            "actor from finray_clone_actor_extended.pt, actor warm-up 500 updates")
     assert variant(ext) not in PAPER_VARIANTS

@@ -67,3 +67,50 @@ def test_a_run_started_from_a_policy_acts_as_that_policy_before_its_first_update
     given = load_policy(path)
     obs = np.random.default_rng(0).uniform(-1, 1, size=(16, 2))
     assert np.array_equal(last.act_batch(obs), given.act_batch(obs))
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_an_actor_warm_up_trains_the_critics_alone_first(tmp_path, algo):
+    """``actor_warmup_updates``: for that many updates the critics (and their targets) learn
+    while the actor, its target and SAC's temperature keep their values; then the actor learns
+    as usual. With 0 the update is the paper's, bit for bit."""
+    path = _policy_file(tmp_path, algo)
+    cls = SACConfig if algo == "sac" else TD3Config
+    warm = make_agent(algo, 2, 2, cls(hidden=(16, 16), init_actor=str(path), actor_warmup_updates=6), seed=0)
+    plain = make_agent(algo, 2, 2, cls(hidden=(16, 16), init_actor=str(path)), seed=0)
+    same = make_agent(algo, 2, 2, cls(hidden=(16, 16), init_actor=str(path), actor_warmup_updates=0), seed=0)
+    start = warm.actor_flat_weights()
+    critic0 = torch.nn.utils.parameters_to_vector(warm.critic.parameters()).detach().clone()
+    target0 = torch.nn.utils.parameters_to_vector(warm.critic_target.parameters()).detach().clone()
+    rng = np.random.default_rng(3)
+
+    def batch():
+        from aptrl.agents.base import Batch
+
+        obs, nxt = (torch.as_tensor(rng.uniform(-1, 1, (32, 2)), dtype=torch.float32) for _ in range(2))
+        return Batch(obs=obs, action=torch.as_tensor(rng.uniform(-1, 1, (32, 2)), dtype=torch.float32),
+                     reward=torch.as_tensor(rng.normal(size=32), dtype=torch.float32), next_obs=nxt,
+                     done=torch.zeros(32))
+
+    batches = [batch() for _ in range(10)]
+    alpha0 = warm.alpha if algo == "sac" else None
+    for b in batches[:6]:
+        warm.update(b)
+        plain.update(b)
+        same.update(b)
+    assert np.array_equal(warm.actor_flat_weights(), start)  # the actor waited
+    assert not np.array_equal(plain.actor_flat_weights(), start)
+    assert np.array_equal(same.actor_flat_weights(), plain.actor_flat_weights())  # 0 is the usual update
+    critic = torch.nn.utils.parameters_to_vector(warm.critic.parameters()).detach()
+    assert not torch.equal(critic, critic0)
+    assert not torch.equal(torch.nn.utils.parameters_to_vector(warm.critic_target.parameters()).detach(), target0)
+    if algo == "sac":
+        assert warm.alpha == alpha0 and plain.alpha != alpha0
+    else:
+        target = torch.nn.utils.parameters_to_vector(warm.actor_target.parameters()).detach().numpy()
+        assert np.array_equal(target, start)
+    for b in batches[6:]:
+        warm.update(b)
+    assert not np.array_equal(warm.actor_flat_weights(), start)  # then it learns
+    with pytest.raises(ValueError, match="actor_warmup_updates must be an integer >= 0"):
+        cls(actor_warmup_updates=-1)

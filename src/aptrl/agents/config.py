@@ -74,6 +74,12 @@ class AgentConfig:
     run's policy); the critics start fresh. Not the paper's protocol: report such runs apart. '' starts
     from random weights. A resumed run starts from its checkpoint; the file must still be there."""
 
+    actor_warmup_updates: int = 0
+    """Updates at the start in which only the critics learn: the actor (and SAC's temperature) keep
+    their initial values, so that an actor started from a policy (init_actor) is not moved by the
+    gradients of critics that have not yet learned its values. 0: the actor learns from the first
+    update, as in the paper."""
+
     def __post_init__(self) -> None:
         # YAML/JSON give lists; the dataclass promises a tuple of ints.
         try:
@@ -94,6 +100,8 @@ class AgentConfig:
         self._check("compile", isinstance(self.compile, bool), "true or false")
         self._check("prefetch", isinstance(self.prefetch, int) and self.prefetch >= 0, "an integer >= 0")
         self._check("init_actor", isinstance(self.init_actor, str), "a path (a string)")
+        self._check("actor_warmup_updates",
+                    isinstance(self.actor_warmup_updates, int) and self.actor_warmup_updates >= 0, "an integer >= 0")
 
     def _check(self, name: str, ok: bool, requirement: str) -> None:
         value = getattr(self, name)

@@ -82,12 +82,15 @@ class SAC(ActorCriticAgent):
 
         critic_loss, q_mean = self._critic_loss(batch, alpha, eps_next)
         gradient_step(self.critic_optimizer, critic_loss)
+        # a Python counter, not a device value: deciding costs no synchronisation
+        learn_actor = self.updates >= self.config.actor_warmup_updates
         with frozen(self.critic):
             actor_loss, log_prob = self._actor_loss(batch.obs, alpha, eps)
-            gradient_step(self.actor_optimizer, actor_loss)
+            if learn_actor:
+                gradient_step(self.actor_optimizer, actor_loss)
         log_prob = log_prob.detach()
         self.target_entropy = self.config.target_entropy(self.updates, self.act_dim)
-        alpha_loss = self._update_alpha(log_prob)
+        alpha_loss = self._update_alpha(log_prob) if learn_actor else torch.zeros((), device=self.device)
         polyak_update(self.critic_target, self.critic, self.config.tau)
         metrics = {
             "critic_loss": critic_loss,

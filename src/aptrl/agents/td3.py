@@ -89,14 +89,15 @@ class DeterministicActorCritic(ActorCriticAgent):
         critic_loss, q_mean = self._critic_loss(batch, noise)
         gradient_step(self.critic_optimizer, critic_loss)
         # a Python counter, not a device value: deciding costs no synchronisation
-        actor_updated = (self.updates + 1) % self.policy_delay == 0
+        delayed = (self.updates + 1) % self.policy_delay == 0
+        actor_updated = delayed and self.updates >= self.config.actor_warmup_updates
         if actor_updated:
             with frozen(self.critic):
                 actor_loss = self._actor_loss(batch.obs)
                 gradient_step(self.actor_optimizer, actor_loss)
             self._latest_actor_loss = actor_loss.detach()
-            # TD3 Algorithm 1: the targets move only together with the actor.
             polyak_update(self.actor_target, self.actor, self.config.tau)
+        if delayed:  # TD3 Algorithm 1: the targets move at the actor's cadence (the critics' in a warm-up too)
             polyak_update(self.critic_target, self.critic, self.config.tau)
         return {
             "critic_loss": critic_loss,

@@ -142,7 +142,7 @@ def options_of(config: dict[str, Any]) -> list[str]:
     """The options of a fin-ray run's config that the paper's setup does not use (the
     efficiency options of ``docs/numerics/efficiency-study.md``), each as a short label:
     the extended observation, an action filter, a target entropy other than -1 per dimension
-    or one that decays, a fixed temperature, an actor started from a policy."""
+    or one that decays, a fixed temperature, an actor started from a policy, an actor warm-up."""
     env = config.get("env_kwargs") or {}
     agent = config.get("agent") or {}
     out = []
@@ -164,6 +164,8 @@ def options_of(config: dict[str, Any]) -> list[str]:
             out.append(f"target entropy {start:g} per dim")
     if agent.get("init_actor"):
         out.append(f"actor from {Path(str(agent['init_actor'])).name}")
+    if int(agent.get("actor_warmup_updates", 0) or 0) > 0:
+        out.append(f"actor warm-up {int(agent['actor_warmup_updates'])} updates")
     return out
 
 
