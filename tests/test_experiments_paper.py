@@ -154,6 +154,7 @@ def test_screen_finray_builds_each_variants_run_and_skips_finished_ones(tmp_path
     assert clone[clone.index("--seed") + 1] == "2" and clone[clone.index("--out") + 1] == str(runs / "scr-clone-s2")
     assert Path(clone[clone.index("--agent.init-actor") + 1]).is_file()  # the extended-observation clone
     assert clone[clone.index("--agent.target-entropy-per-dim") + 1] == "-3"
+    assert clone[clone.index("--agent.actor-warmup-updates") + 1] == "2000"
     assert json.loads(filt[filt.index("--env-kwargs") + 1])["action_filter"] == {"kind": "lowpass", "beta": 0.1}
     done = subprocess.run(["bash", str(SCRIPTS / "screen_finray.sh"), "bogus"], env=env, capture_output=True,
                           text=True, timeout=60)

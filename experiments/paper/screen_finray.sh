@@ -15,7 +15,8 @@
 #   extlow    ext, with SAC's target entropy -3 per dimension instead of -1
 #   extfilt   ext, with the first-order low-pass action filter (beta 0.1, every numerical step)
 #   clone     ext, with target entropy -3, the actor started at the behaviour clone of the best
-#             sinusoid (not the paper's protocol: reported apart)
+#             sinusoid and held for the critics' first 2,000 updates (not the paper's protocol:
+#             reported apart)
 # Watch it with `aptrl status "$RUNS"/scr-*`. To stop cleanly: touch "$RUNS/STOP", then kill -INT
 # the running `aptrl train`/`aptrl resume`; the script stops after its checkpoint.
 set -uo pipefail
@@ -34,7 +35,7 @@ common=(finray --strategy apt --workers 2 --interactions "$BUDGET" --progress fa
         --reward dinkelbach --reward-constants "$CAL")
 EXT='"observation": "extended"'
 runs=("$@")
-[ ${#runs[@]} -eq 0 ] && runs=(ext clone extlow paper extfilt)
+[ ${#runs[@]} -eq 0 ] && runs=(ext extlow clone paper extfilt)
 for name in "${runs[@]}"; do
   variant=${name%-s*}; seed=0
   [ "$variant" != "$name" ] && seed=${name##*-s}
@@ -43,7 +44,8 @@ for name in "${runs[@]}"; do
     ext) extra=(--env-kwargs "{$EXT}") ;;
     extlow) extra=(--env-kwargs "{$EXT}" --agent.target-entropy-per-dim -3) ;;
     extfilt) extra=(--env-kwargs "{$EXT, \"action_filter\": {\"kind\": \"lowpass\", \"beta\": 0.1}}") ;;
-    clone) extra=(--env-kwargs "{$EXT}" --agent.target-entropy-per-dim -3 --agent.init-actor "$CLONE") ;;
+    clone) extra=(--env-kwargs "{$EXT}" --agent.target-entropy-per-dim -3 --agent.init-actor "$CLONE"
+                  --agent.actor-warmup-updates 2000) ;;
     *) echo "unknown variant in $name (paper, ext, extlow, extfilt, clone)"; exit 2 ;;
   esac
   dir=$RUNS/scr-$variant-s$seed
