@@ -1,7 +1,7 @@
 """What slows a CPU learner in a Ray driver: the same SAC update timed in one process as
 Ray's pieces are added, interleaved so that the machine's drift falls on every condition.
 
-Conditions, each timed ``--rounds`` times in turn (one thread, KS-sized transitions, the
+Conditions, each timed ``--rounds`` times in turn (``--threads`` torch threads, 1 by default, KS-sized transitions, the
 run's default network, SAC 2 x 512 at batch 256):
 
 - ``plain``: in a fresh process without Ray (one per round);
@@ -31,13 +31,13 @@ import numpy as np
 from harness import RESULTS, machine
 
 
-def make_update(hidden: tuple[int, ...], batch: int) -> Any:
+def make_update(hidden: tuple[int, ...], batch: int, threads: int = 1) -> Any:
     import torch
 
     from aptrl.agents import SACConfig, make_agent
     from aptrl.replay.buffer import ReplayBuffer, transition_dtype
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(5000, 64, 4, seed=0)
     rec = np.zeros(5000, dtype=transition_dtype(64, 4, 0))
@@ -87,10 +87,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--updates", type=int, default=30)
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the update")
     p.add_argument("--name", default="ray_learner_probe")
     p.add_argument("--plain-once", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
-    timed = make_update((512, 512), 256)
+    timed = make_update((512, 512), 256, args.threads)
     if args.plain_once:
         print(timed(args.updates))
         return
@@ -100,7 +101,8 @@ def main() -> None:
     import ray
 
     def plain() -> float:
-        out = subprocess.run([sys.executable, __file__, "--plain-once", "--updates", str(args.updates)],
+        out = subprocess.run([sys.executable, __file__, "--plain-once", "--updates", str(args.updates),
+                              "--threads", str(args.threads)],
                              capture_output=True, text=True, check=True)
         return float(out.stdout.split()[-1])
 
@@ -144,7 +146,7 @@ def main() -> None:
     for name, row in summary.items():
         print(f"{name:17s} {1e3 * row['median_s']:6.1f} ms per update ({row['over_plain']:.2f}x plain); rounds "
               + ", ".join(f"{1e3 * x:.1f}" for x in row["rounds_s"]), flush=True)
-    out = {"machine": machine(), "updates_per_round": args.updates, "rounds": args.rounds, "conditions": summary}
+    out = {"machine": machine(), "threads": args.threads, "updates_per_round": args.updates, "rounds": args.rounds, "conditions": summary}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=1) + "\n")
 
 

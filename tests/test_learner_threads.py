@@ -52,7 +52,7 @@ def test_fit_threads_by_strategy_pause_and_evaluation(monkeypatch):
     assert _runner(LockstepRunner, evaluating=True) == 3
     assert _runner(LockstepRunner, evaluating=False, requested=1) == 1  # --learner-threads 1
     slower = ThreadChooser()
-    slower._choices[4] = (1, slower.clock())  # measured: 4 threads no faster than 1
+    slower._choices[4] = (1, slower.clock(), slower.hold)  # measured: 4 threads no faster than 1
     assert _runner(LockstepRunner, evaluating=False, chooser=slower) == 1
     assert _runner(AptRunner, evaluating=False, chooser=slower) == 1  # 2 free, not measured: 1 is timed first
 
@@ -111,7 +111,7 @@ def _time(chooser: ThreadChooser, free: int, ms_per_update: dict[int, float], ch
 
 def test_chooser_keeps_one_thread_where_more_collapse_and_measures_again_later():
     clock, said = _Clock(), []
-    chooser = ThreadChooser(trial_updates=16, hold=300.0, clock=clock, log=said.append)
+    chooser = ThreadChooser(trial_updates=16, hold=300.0, first_hold=300.0, clock=clock, log=said.append)
     collapse = {1: 14.0, 2: 318.0}  # measured beside a training run on a 2-core EPYC
     assert chooser.choose(2) == 1  # one thread timed first
     assert _time(chooser, 2, collapse, chunks=3) == 2  # the first run is warm-up: 16 timed, then 2
@@ -123,6 +123,41 @@ def test_chooser_keeps_one_thread_where_more_collapse_and_measures_again_later()
     assert _time(chooser, 2, {1: 14.0, 2: 7.0}, chunks=3) == 2
     assert _time(chooser, 2, {1: 14.0, 2: 7.0}, chunks=3) == 2
     assert "7.0 ms on 2: 2," in said[-1]
+
+
+def test_the_first_choice_is_timed_again_soon_and_later_ones_stand_longer():
+    """The first choice is made beside the run's start-up: it stands for first_hold, and the
+    choices after it for hold."""
+    clock, said = _Clock(), []
+    chooser = ThreadChooser(trial_updates=16, hold=300.0, first_hold=30.0, clock=clock, log=said.append)
+    startup = {1: 40.0, 2: 37.0}  # two threads slowed by start-up work: one chosen
+    _time(chooser, 2, startup, chunks=3)
+    assert _time(chooser, 2, startup, chunks=3) == 1 and said[-1].endswith("for 30 s")
+    clock.t = 29.0
+    assert _time(chooser, 2, {1: 36.0, 2: 23.0}) == 1  # stands for its 30 s
+    clock.t = 31.0  # timed again, now that the start-up is over: 2 threads, for 300 s
+    _time(chooser, 2, {1: 36.0, 2: 23.0}, chunks=3)
+    assert _time(chooser, 2, {1: 36.0, 2: 23.0}, chunks=3) == 2 and said[-1].endswith("for 300 s")
+    clock.t = 31.0 + 299.0
+    assert _time(chooser, 2, {1: 36.0, 2: 40.0}) == 2
+    with pytest.raises(ValueError, match="first_hold"):
+        ThreadChooser(first_hold=0)
+
+
+def test_one_slow_run_of_updates_does_not_decide_the_choice():
+    """A trial is judged by the median of its runs of updates: one run slowed by another
+    process (here 2 threads once at 400 ms an update among runs at 23 ms) leaves 2 threads
+    chosen, where its total time would have chosen 1."""
+    chooser = ThreadChooser(trial_updates=24, clock=_Clock())
+    assert chooser.choose(2) == 1
+    chooser.record(chooser.epoch, 8, 0.3)  # the warm-up run
+    for _ in range(3):
+        chooser.record(chooser.epoch, 8, 8 * 0.036)
+    assert chooser.choose(2) == 2
+    chooser.record(chooser.epoch, 8, 1.0)  # warm-up
+    for seconds in (8 * 0.023, 8 * 0.400, 8 * 0.023):
+        chooser.record(chooser.epoch, 8, seconds)
+    assert chooser.choose(2) == 2  # the total, 3.5 s for 24 updates, would say 1
 
 
 @pytest.mark.parametrize(("many", "chosen"), [(11.0, 2), (19.0, 1)])
@@ -146,7 +181,7 @@ def test_chooser_counts_no_updates_that_straddle_a_change():
     chooser.choose(2)
     chooser.record(chooser.epoch, 8, 0.1)  # warm-up again after the change
     chooser.record(chooser.epoch, 8, 0.1)
-    assert chooser._trials[2] == {1: [8, 0.1]}
+    assert chooser._trials[2] == {1: [8, 0.1, [(0.1 / 8, 8)]]}
 
 
 def test_chooser_refuses_bad_settings_by_name():

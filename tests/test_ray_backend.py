@@ -132,6 +132,35 @@ def test_row_buffer_waits_when_full_and_take_frees_it():
     assert buffer.push_row(np.zeros(layout.width), should_stop=lambda: True) == 0.0  # stop: no wait
 
 
+def test_a_paused_actors_worker_sleeps_until_the_pause_is_lifted(monkeypatch):
+    """A paused actor's worker thread waits on the pause itself rather than waking every few
+    milliseconds: lifting the pause wakes it at once (here the longest wait is made 60 s, so
+    only the wake-up can end it), a late call never undoes a newer one, and an actor that is not
+    paused does not wait."""
+    from aptrl.training.ray_backend import PauseSignal
+
+    monkeypatch.setattr(PauseSignal, "WAIT", 60.0)
+    signal = PauseSignal(paused=True)
+    woke = threading.Event()
+    started = threading.Event()
+
+    def worker() -> None:
+        started.set()
+        signal.wait_cleared(0.002)
+        woke.set()
+
+    thread = threading.Thread(target=worker, daemon=True)
+    thread.start()
+    started.wait(5)
+    assert not woke.wait(0.2)  # still paused: still asleep
+    signal.apply(False, seq=2)
+    assert woke.wait(10)  # woken by the lift, long before the 60-s wait ends
+    thread.join(5)
+    signal.apply(True, seq=1)  # older than the lift: ignored
+    assert not signal.is_set()
+    signal.wait_cleared(0.002)  # not paused: returns at once
+
+
 @pytest.mark.slow  # a CLI run on its own Ray instance: 26 s on a 2-core machine
 def test_cli_trains_on_a_private_ray_instance(tmp_path):
     """``--backend ray`` without an address starts Ray for the run and shuts it down after."""

@@ -256,6 +256,11 @@ class PauseFlag(StopFlag):
     def clear(self) -> None:
         self._flag.value = 0
 
+    def wait_cleared(self, poll: float) -> None:
+        """Sleep ``poll`` seconds: a byte in shared memory cannot be waited on, so a paused
+        worker looks again after each sleep."""
+        time.sleep(poll)
+
 
 class MessageRing:
     """SPSC ring of short text messages (a worker's faults) in shared memory.

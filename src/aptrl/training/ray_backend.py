@@ -19,7 +19,8 @@ stop, a semaphore for the lock-step permits. Other actor threads (a threaded act
   worker's telemetry and fault messages; a full buffer makes the worker wait (counted
   as wait time), as a full ring does;
 * weights: published once per version into the object store (``ray.put``) and handed to
-  every actor, which swaps them in between two steps;
+  every actor that is not paused, which swaps them in between two steps; a paused actor gets
+  the newest with the call that lets it go on;
 * lock-step permits (ST/SPT): ``release`` calls add permits to the actor's semaphore;
 * the rate limiter's pause (APT): ``set_paused`` calls, numbered so that a late call never
   undoes a newer one; only actors on the learner's node are ever paused (pausing one
@@ -196,18 +197,33 @@ class PauseSignal:
     sequence number, and a call older than the newest one applied changes nothing.
     """
 
+    WAIT = 0.1
+    """Longest :meth:`wait_cleared` wait: the worker looks at its stop flag and writes its
+    heartbeat at least this often while paused."""
+
     def __init__(self, paused: bool = False) -> None:
-        self._lock = threading.Lock()
+        self._cleared = threading.Condition(threading.Lock())
         self._paused = bool(paused)
         self._seq = -1
 
     def apply(self, paused: bool, seq: int) -> None:
-        with self._lock:
+        with self._cleared:
             if int(seq) > self._seq:
                 self._seq, self._paused = int(seq), bool(paused)
+                if not self._paused:
+                    self._cleared.notify_all()
 
     def is_set(self) -> bool:
         return self._paused
+
+    def wait_cleared(self, poll: float) -> None:
+        """Return when the pause is lifted, or after :attr:`WAIT` seconds. A paused actor's
+        worker thread sleeps here instead of waking every ``poll`` seconds (a shared-memory
+        flag's only way): on a 2-core machine those wake-ups took 7 % of a core per paused
+        actor, from the learner beside it."""
+        with self._cleared:
+            if self._paused:
+                self._cleared.wait(self.WAIT)
 
 
 class RayEnvWorker:
@@ -248,7 +264,8 @@ class RayEnvWorker:
         return rows, stats, self.faults.drain()
 
     def set_weights(self, flat: np.ndarray, version: int) -> None:
-        self.weights.publish(np.array(flat, dtype=np.float32), version)  # the store's copy is read-only
+        if int(version) > self.weights.version():  # an older version arriving late is not copied
+            self.weights.publish(np.array(flat, dtype=np.float32), version)  # the store's copy is read-only
 
     def release(self, steps: int, flat: np.ndarray | None = None, version: int = -1) -> None:
         """Lock-step permits, after the weights they must act with (one call: the calls of a
@@ -259,8 +276,11 @@ class RayEnvWorker:
         for _ in range(int(steps)):
             self.permits.release()
 
-    def set_paused(self, paused: bool, seq: int) -> None:
-        """The rate limiter's request to pause between steps (or to go on); ``seq`` orders the calls."""
+    def set_paused(self, paused: bool, seq: int, flat: np.ndarray | None = None, version: int = -1) -> None:
+        """The rate limiter's request to pause between steps (or to go on); ``seq`` orders the
+        calls. A request to go on brings the weights published while the actor was paused."""
+        if flat is not None:
+            self.set_weights(flat, version)
         self.pause.apply(paused, seq)
 
     def stop(self) -> None:
@@ -284,7 +304,7 @@ class RayBackend(WorkerBackend):
             instance is sized for the workers' total.
     """
 
-    def __init__(self, *args: Any, address: str = "", take_wait: float = 0.05, start_timeout: float = 300.0,
+    def __init__(self, *args: Any, address: str = "", take_wait: float = 0.25, start_timeout: float = 300.0,
                  cpus_per_worker: float = 1.0, **kwargs: Any) -> None:
         if ray is None:
             raise RuntimeError("the ray backend needs Ray: pip install 'aptrl[ray]'")
@@ -308,8 +328,9 @@ class RayBackend(WorkerBackend):
         self.stats = np.zeros((self.n_workers, N_STATS))
         self._carry = np.zeros((self.n_workers, N_STATS))  # counters of replaced actors
         self._faults: list[tuple[int, str]] = []
-        self._weights: tuple[Any, int] | None = None  # (object ref, version) last published
-        self._sent_version = [-1] * self.n_workers  # lock-step: the version each actor was sent
+        self._weights: tuple[Any, int] | None = None  # (object ref, version) last put in the store
+        self._latest: tuple[np.ndarray, int] | None = None  # the weights last published, and their version
+        self._sent_version = [-1] * self.n_workers  # the weights' version each actor was sent last
         self._owns_ray = False
         self._reaper: Any = None
         self._actor_class: Any = None
@@ -361,7 +382,7 @@ class RayBackend(WorkerBackend):
 
     def _spawn(self, k: int, permits: int | None) -> None:
         """Actor ``k`` with the current weights and ``permits`` lock-step permits (None: APT)."""
-        weights = self._weights if self._weights is not None else (None, -1)
+        weights = self._stored() or (None, -1)
         actor = self._actor_class.options(max_concurrency=4, num_cpus=self.cpus_per_worker, max_restarts=0,
                                           runtime_env={"env_vars": dict(SINGLE_THREAD_ENV)}
                                           ).remote(self._setup(k), self.dtype, self.ring_capacity, permits, *weights,
@@ -425,7 +446,12 @@ class RayBackend(WorkerBackend):
             want = k in self._paused
             if actor is not None and want != self._pause_sent[k]:
                 self._pause_seq += 1
-                actor.set_paused.remote(want, self._pause_seq)
+                weights = None if want else self._stored()
+                if weights is not None and self._sent_version[k] != weights[1]:
+                    actor.set_paused.remote(False, self._pause_seq, *weights)  # what it missed
+                    self._sent_version[k] = weights[1]
+                else:
+                    actor.set_paused.remote(want, self._pause_seq)
                 self._pause_sent[k] = want
 
     def check_health(self) -> list[int]:
@@ -533,20 +559,33 @@ class RayBackend(WorkerBackend):
     def publish(self, flat: np.ndarray, version: int) -> None:
         """APT: to every actor at once. Lock-step: with the next permits (:meth:`release_steps`)."""
         self._connect()  # the trainer publishes version 0 before it starts the workers
-        self._weights = (ray.put(np.asarray(flat, dtype=np.float32)), int(version))
+        self._latest = (np.array(flat, dtype=np.float32), int(version))  # a copy: the caller may reuse its array
         if self.lockstep:
             return
-        for actor in self.actors:
-            if actor is not None:
-                actor.set_weights.remote(*self._weights)
+        for k, actor in enumerate(self.actors):
+            # a paused actor acts on nothing: it gets the newest weights when it goes on
+            # (pause_workers), and while every actor is paused nothing goes into the store
+            if actor is not None and not self._pause_sent[k]:
+                weights = self._stored()
+                assert weights is not None
+                actor.set_weights.remote(*weights)
+                self._sent_version[k] = weights[1]
+
+    def _stored(self) -> tuple[Any, int] | None:
+        """The latest published weights as an object in Ray's store (put there once per
+        version, when an actor first needs them); None before the first publish."""
+        if self._latest is not None and (self._weights is None or self._weights[1] != self._latest[1]):
+            self._weights = (ray.put(self._latest[0]), self._latest[1])
+        return self._weights
 
     def release_steps(self, steps: int) -> None:
         """Lock-step mode: allow every worker ``steps`` more transitions, acted with the
         weights published last (sent along when that actor does not have them yet)."""
         for k, actor in enumerate(self.actors):
-            if self._weights is not None and self._sent_version[k] != self._weights[1]:
-                actor.release.remote(steps, *self._weights)
-                self._sent_version[k] = self._weights[1]
+            weights = self._stored()
+            if weights is not None and self._sent_version[k] != weights[1]:
+                actor.release.remote(steps, *weights)
+                self._sent_version[k] = weights[1]
             else:
                 actor.release.remote(steps)
             self.released[k] += steps

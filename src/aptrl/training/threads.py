@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any
 
 
 class ThreadChooser:
@@ -29,11 +30,15 @@ class ThreadChooser:
         trial_updates: updates timed for each of the two counts before choosing.
         margin: ``free`` threads are kept only if at least this much faster than one.
         hold: seconds a choice stands before both counts are timed again.
+        first_hold: seconds the first choice for a number of free cores stands: it is made
+            in the run's first seconds, beside start-up work (Ray's actors and daemons
+            starting), and one such choice of 1 thread held for ``hold`` cost a 120-s KS run
+            a third of its updates.
         clock: seconds, monotonic (a test passes its own).
         log: called with a message when a choice is made.
     """
 
-    def __init__(self, trial_updates: int = 24, margin: float = 1.1, hold: float = 300.0,
+    def __init__(self, trial_updates: int = 24, margin: float = 1.1, hold: float = 300.0, first_hold: float = 30.0,
                  clock: Callable[[], float] = time.monotonic, log: Callable[[str], None] | None = None) -> None:
         if trial_updates < 1:
             raise ValueError(f"trial_updates must be >= 1, got {trial_updates}")
@@ -41,21 +46,24 @@ class ThreadChooser:
             raise ValueError(f"margin must be >= 1, got {margin}")
         if not hold > 0:
             raise ValueError(f"hold must be > 0 seconds, got {hold}")
+        if not first_hold > 0:
+            raise ValueError(f"first_hold must be > 0 seconds, got {first_hold}")
         self.trial_updates = int(trial_updates)
         self.margin = float(margin)
         self.hold = float(hold)
+        self.first_hold = float(first_hold)
         self.clock = clock
         self.log = log or (lambda msg: None)
         self.free = 0
         self.threads = 0
         self.epoch = 0
         self._warm_epoch = -1
-        self._choices: dict[int, tuple[int, float]] = {}  # free cores -> (threads, when chosen)
-        self._trials: dict[int, dict[int, list[float]]] = {}  # free -> threads -> [updates, seconds]
+        self._choices: dict[int, tuple[int, float, float]] = {}  # free cores -> (threads, when chosen, held for)
+        self._trials: dict[int, dict[int, list[Any]]] = {}  # free -> threads -> [updates, seconds, runs]
 
     def _chosen(self, free: int) -> int | None:
         choice = self._choices.get(free)
-        if choice is not None and self.clock() - choice[1] < self.hold:
+        if choice is not None and self.clock() - choice[1] < choice[2]:
             return choice[0]
         return None
 
@@ -75,15 +83,29 @@ class ThreadChooser:
             self.epoch += 1
         return threads
 
-    def _decide(self, free: int, trial: dict[int, list[float]]) -> int:
-        one = trial[1][1] / trial[1][0]
-        many = trial[free][1] / trial[free][0]
+    @staticmethod
+    def _per_update(entry: list[Any]) -> float:
+        """Seconds per update of a trial: the median over its runs of updates, weighted by
+        their updates, so that one run slowed by another process (a worker let go for a
+        moment, a daemon waking) does not decide alone."""
+        runs = sorted(entry[2])  # (seconds per update, updates) per run
+        half, seen = entry[0] / 2.0, 0
+        for per_update, updates in runs:
+            seen += updates
+            if seen >= half:
+                return per_update
+        return entry[1] / entry[0]
+
+    def _decide(self, free: int, trial: dict[int, list[Any]]) -> int:
+        one = self._per_update(trial[1])
+        many = self._per_update(trial[free])
         threads = free if many * self.margin < one else 1
-        self._choices[free] = (threads, self.clock())
+        hold = self.hold if free in self._choices else self.first_hold
+        self._choices[free] = (threads, self.clock(), hold)
         del self._trials[free]
         why = "" if threads == free else f" (not {self.margin:g}x faster: another process may share the cores)"
         self.log(f"learner threads with {free} free cores: {one * 1e3:.1f} ms per update on 1 thread, "
-                 f"{many * 1e3:.1f} ms on {free}: {threads}{why}, for {self.hold:.0f} s")
+                 f"{many * 1e3:.1f} ms on {free}: {threads}{why}, for {hold:.0f} s")
         return threads
 
     def record(self, epoch: int, updates: int, seconds: float) -> None:
@@ -93,6 +115,7 @@ class ThreadChooser:
         if self._warm_epoch != epoch:  # the first run after a change warms the thread pool
             self._warm_epoch = epoch
             return
-        entry = self._trials.setdefault(self.free, {}).setdefault(self.threads, [0, 0.0])
+        entry = self._trials.setdefault(self.free, {}).setdefault(self.threads, [0, 0.0, []])
         entry[0] += updates
         entry[1] += seconds
+        entry[2].append((seconds / updates, updates))

@@ -328,7 +328,7 @@ class EnvWorker:
                 # the learner is behind: leave it the core until it is back in the band
                 self.clock.stop()
                 self._publish_clock()
-                time.sleep(PAUSE_POLL)
+                self.ch.pause.wait_cleared(PAUSE_POLL)
                 paused += time.perf_counter() - now
                 self.stats[STAT_PAUSED] = paused
                 continue
