@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -515,3 +516,21 @@ def test_a_run_with_options_beyond_the_papers_setup_is_its_own_variant():
     assert variant(ext) == ("gslf; observation extended, action filter lowpass beta 0.1, target entropy -3 per dim, "
                             "actor from finray_clone_actor_extended.pt, actor warm-up 500 updates")
     assert variant(ext) not in PAPER_VARIANTS
+
+
+def test_a_baseline_serves_runs_that_differ_only_in_observation_action_filter_or_reward():
+    """The sinusoid baseline prescribes the offset, so a run with the extended observation, an
+    action filter or another reward is compared with it; a run on another grid is refused."""
+    from types import SimpleNamespace
+
+    from aptrl.analysis.finray import Baseline, check_baseline
+
+    baseline = Baseline(Path("base"), {}, {"solver": {"cells_per_length": 32}}, "?")
+
+    def run(env_kwargs):
+        return SimpleNamespace(config={"env_kwargs": env_kwargs}, path=Path("run"))
+
+    check_baseline(run({"solver": {"cells_per_length": 32}, "observation": "extended", "reward": "dinkelbach",
+                        "action_filter": {"kind": "lowpass", "beta": 0.1}}), baseline)
+    with pytest.raises(ValueError, match="differing: solver"):
+        check_baseline(run({"solver": {"cells_per_length": 48}, "observation": "extended"}), baseline)

@@ -75,6 +75,9 @@ class Baseline:
 
 #: env arguments that change the reward, not the flow: a baseline serves runs of any reward
 _REWARD_KWARGS = ("reward", "reward_constants")
+_CONTROL_KWARGS = ("observation", "action_filter")
+"""Env arguments that change what the policy sees or how its action becomes the offset, not
+the flow: the baseline prescribes the offset at every numerical step, so its cases are the same."""
 
 
 def read_baseline(path: str | Path) -> Baseline:
@@ -105,11 +108,13 @@ def read_baseline(path: str | Path) -> Baseline:
 
 def check_baseline(run: Run, baseline: Baseline) -> None:
     """Refuse a baseline made in another environment setup than the run's (other episode
-    length, grid, start, ...; the reward arguments may differ). Equal arguments made by
+    length, grid, start, ...; the reward arguments, the observation and the action filter may
+    differ). Equal arguments made by
     different commits can still mean different solver defaults: ``aptrl replay --baseline``
     re-runs the compared case and checks it against the stored series."""
-    mine = {k: v for k, v in run.config.get("env_kwargs", {}).items() if k not in _REWARD_KWARGS}
-    theirs = {k: v for k, v in baseline.env_kwargs.items() if k not in _REWARD_KWARGS}
+    skip = _REWARD_KWARGS + _CONTROL_KWARGS
+    mine = {k: v for k, v in run.config.get("env_kwargs", {}).items() if k not in skip}
+    theirs = {k: v for k, v in baseline.env_kwargs.items() if k not in skip}
     if mine != theirs:
         keys = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         raise ValueError(
