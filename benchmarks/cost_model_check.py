@@ -45,7 +45,7 @@ import numpy as np
 
 from aptrl.analysis.cost_model import Measured, measure_run, predict
 from aptrl.machine import usable_cores
-from harness import RESULTS, machine, run
+from harness import RESULTS, machine, run, sac_on_ks_sized_data
 
 STRATEGIES = (("st", 1), ("spt", 2), ("apt", 2))
 HIDDEN, BATCH = (256, 256), 256
@@ -56,20 +56,9 @@ SKIP_S = 10.0  # seconds after the first update left out of the measurement (sta
 def time_updates(hidden: tuple[int, ...] = HIDDEN, batch: int = BATCH, threads: int = 1, rounds: int = 3,
                  n: int = 10) -> float:
     """Median seconds per SAC update (KS-sized transitions) on this machine now."""
-    import torch
-
-    from aptrl.agents import SACConfig, make_agent
-    from aptrl.replay.buffer import ReplayBuffer, transition_dtype
     from aptrl.replay.prefetch import batch_source
 
-    torch.set_num_threads(threads)
-    rng = np.random.default_rng(0)
-    buf = ReplayBuffer(5000, 64, 4, seed=0)
-    rec = np.zeros(5000, dtype=transition_dtype(64, 4, 0))
-    rec["obs"], rec["next_obs"] = rng.standard_normal((2, 5000, 64))
-    rec["action"] = rng.uniform(-1, 1, (5000, 4))
-    buf.add(rec)
-    agent = make_agent("sac", 64, 4, SACConfig(hidden=hidden, batch_size=batch, device="cpu"), seed=0)
+    agent, buf = sac_on_ks_sized_data(hidden, batch, threads)
     times = []
     with batch_source(buf, batch, agent.device, 0) as src:
         for _ in range(3):

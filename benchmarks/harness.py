@@ -96,3 +96,22 @@ def machine() -> dict[str, Any]:
         "cuda": torch.cuda.is_available(),
         "date": time.strftime("%Y-%m-%d %H:%M"),
     }
+
+
+def sac_on_ks_sized_data(hidden: tuple[int, ...], batch: int, threads: int = 1) -> tuple[Any, Any]:
+    """A CPU SAC learner of ``hidden`` widths and a replay buffer of 5,000 random KS-sized
+    transitions (64 observations, 4 actions), for timing updates: ``(agent, buffer)``."""
+    import torch
+
+    from aptrl.agents import SACConfig, make_agent
+    from aptrl.replay.buffer import ReplayBuffer, transition_dtype
+
+    torch.set_num_threads(threads)
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(5000, 64, 4, seed=0)
+    rec = np.zeros(5000, dtype=transition_dtype(64, 4, 0))
+    rec["obs"], rec["next_obs"] = rng.standard_normal((2, 5000, 64))
+    rec["action"] = rng.uniform(-1, 1, (5000, 4))
+    buf.add(rec)
+    agent = make_agent("sac", 64, 4, SACConfig(hidden=hidden, batch_size=batch, device="cpu"), seed=0)
+    return agent, buf

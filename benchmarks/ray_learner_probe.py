@@ -28,23 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from harness import RESULTS, machine
+from harness import RESULTS, machine, sac_on_ks_sized_data
 
 
 def make_update(hidden: tuple[int, ...], batch: int, threads: int = 1) -> Any:
-    import torch
-
-    from aptrl.agents import SACConfig, make_agent
-    from aptrl.replay.buffer import ReplayBuffer, transition_dtype
-
-    torch.set_num_threads(threads)
-    rng = np.random.default_rng(0)
-    buf = ReplayBuffer(5000, 64, 4, seed=0)
-    rec = np.zeros(5000, dtype=transition_dtype(64, 4, 0))
-    rec["obs"], rec["next_obs"] = rng.standard_normal((2, 5000, 64))
-    rec["action"] = rng.uniform(-1, 1, (5000, 4))
-    buf.add(rec)
-    agent = make_agent("sac", 64, 4, SACConfig(hidden=hidden, batch_size=batch, device="cpu"), seed=0)
+    agent, buf = sac_on_ks_sized_data(hidden, batch, threads)
     batches = [buf.sample(batch) for _ in range(8)]
 
     def timed(n: int) -> float:
@@ -146,7 +134,8 @@ def main() -> None:
     for name, row in summary.items():
         print(f"{name:17s} {1e3 * row['median_s']:6.1f} ms per update ({row['over_plain']:.2f}x plain); rounds "
               + ", ".join(f"{1e3 * x:.1f}" for x in row["rounds_s"]), flush=True)
-    out = {"machine": machine(), "threads": args.threads, "updates_per_round": args.updates, "rounds": args.rounds, "conditions": summary}
+    out = {"machine": machine(), "threads": args.threads, "updates_per_round": args.updates, "rounds": args.rounds,
+           "conditions": summary}
     (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=1) + "\n")
 
 
