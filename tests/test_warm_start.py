@@ -67,6 +67,7 @@ def test_a_run_started_from_a_policy_acts_as_that_policy_before_its_first_update
     given = load_policy(path)
     obs = np.random.default_rng(0).uniform(-1, 1, size=(16, 2))
     assert np.array_equal(last.act_batch(obs), given.act_batch(obs))
+    assert f"actor started from {path} (agent.init_actor)" in (result.run_dir / "events.log").read_text()
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3"])

@@ -375,6 +375,10 @@ class Runner:
                 f"training {cfg.env} with {cfg.strategy.upper()} x{self.n_workers} ({cfg.algo}), "
                 f"{cfg.interactions} interactions -> {self.run_dir.path}, on {cpu_summary()}"
             )  # each leg of a resumed run names its own machine here
+            if cfg.agent.init_actor and learner.updates == 0:
+                warm = cfg.agent.actor_warmup_updates
+                telemetry.log(f"actor started from {cfg.agent.init_actor} (agent.init_actor)"
+                              + (f"; it waits while the critics make their first {warm} updates" if warm else ""))
             self.loop()
             if self.stopped_by == "time_limit":
                 telemetry.log(f"time limit of {cfg.time_limit:g} s reached at {learner.interactions} interactions")
