@@ -139,7 +139,9 @@ def test_screen_finray_builds_each_variants_run_and_skips_finished_ones(tmp_path
     (runs / "scr-paper-s0").mkdir(parents=True)
     (runs / "scr-paper-s0" / "status.json").write_text(json.dumps({"state": "finished"}))
     env = {**_env(runs), "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "BUDGET": "600"}
-    done = subprocess.run(["bash", str(SCRIPTS / "screen_finray.sh"), "paper", "ext", "clone-s2", "extfilt"],
+    for name in ("scr-paper-s0", "scr-ext-s1", "scr-clone-s2", "scr-extfilt-s0"):  # none of these published
+        assert not (REPO / "docs" / "results" / name).exists()
+    done = subprocess.run(["bash", str(SCRIPTS / "screen_finray.sh"), "paper", "ext-s1", "clone-s2", "extfilt"],
                           env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "paper finished already" in done.stdout
@@ -150,7 +152,7 @@ def test_screen_finray_builds_each_variants_run_and_skips_finished_ones(tmp_path
         assert call[call.index("--interactions") + 1] == "600"
         assert json.loads(call[call.index("--env-kwargs") + 1])["observation"] == "extended"
     ext, clone, filt = calls
-    assert ext[ext.index("--out") + 1] == str(runs / "scr-ext-s0") and "--agent.init-actor" not in ext
+    assert ext[ext.index("--out") + 1] == str(runs / "scr-ext-s1") and "--agent.init-actor" not in ext
     assert clone[clone.index("--seed") + 1] == "2" and clone[clone.index("--out") + 1] == str(runs / "scr-clone-s2")
     assert Path(clone[clone.index("--agent.init-actor") + 1]).is_file()  # the extended-observation clone
     assert clone[clone.index("--agent.target-entropy-per-dim") + 1] == "-3"
@@ -159,3 +161,6 @@ def test_screen_finray_builds_each_variants_run_and_skips_finished_ones(tmp_path
     done = subprocess.run(["bash", str(SCRIPTS / "screen_finray.sh"), "bogus"], env=env, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 2 and "unknown variant in bogus" in done.stdout
+    done = subprocess.run(["bash", str(SCRIPTS / "screen_finray.sh"), "ext"], env=env, capture_output=True,
+                          text=True, timeout=60)  # scr-ext-s0 is published in docs/results: skipped
+    assert done.returncode == 0 and "ext published already" in done.stdout
