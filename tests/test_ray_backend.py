@@ -51,7 +51,8 @@ def test_strategies_run_with_workers_as_ray_actors(tmp_path, ray_instance, strat
     acted = stored["policy_version"][stored["policy_version"] >= 0]
     assert acted.size and acted.max() > 0  # the actors picked up published weights
     metrics = read_csv(Path(result.run_dir) / "metrics.csv")
-    assert float(metrics[-1]["worker_busy_mean"]) > 0.0  # telemetry travels with the transitions
+    # telemetry travels with the transitions (a row whose window saw no take result reads 0)
+    assert max(float(row["worker_busy_mean"]) for row in metrics) > 0.0
     if strategy == "spt":  # lock-step: weights reach the actors before the permits that use them
         lags = [float(r["policy_lag_max"]) for r in metrics if r["policy_lag_max"] not in ("", "nan")]
         assert lags and max(lags) <= 1.0
