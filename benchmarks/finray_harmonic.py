@@ -71,11 +71,11 @@ def study(run_dir: Path, last: int) -> list[dict[str, Any]]:
     env = FinRayEnv(**{k: v for k, v in env_kwargs.items() if k not in ("observation", "action_filter")})
     frequency = env.config.motion.frequency
     files = episode_files(run)
+    at = dict(zip((int(i) for i in run.evals["eval_index"]), (int(n) for n in run.evals["interactions"])))
     rows = []
     for index in sorted(files)[-last:]:
         episodes = load_episodes(files[index])
-        with np.load(files[index]) as f:
-            interactions = int(f["meta_interactions"])
+        interactions = at.get(index, -1)
         for k, ep in enumerate(episodes):
             phys = ep["physics"]
             fit = first_harmonic(phys["epsilon"], env.tau, frequency)

@@ -181,7 +181,7 @@ def test_chooser_counts_no_updates_that_straddle_a_change():
     chooser.choose(2)
     chooser.record(chooser.epoch, 8, 0.1)  # warm-up again after the change
     chooser.record(chooser.epoch, 8, 0.1)
-    assert chooser._trials[2] == {1: [8, 0.1, [(0.1 / 8, 8)]]}
+    assert chooser._trials[2] == {1: [(0.1 / 8, 8)]}
 
 
 def test_chooser_refuses_bad_settings_by_name():

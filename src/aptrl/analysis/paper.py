@@ -143,6 +143,9 @@ def options_of(config: dict[str, Any]) -> list[str]:
     efficiency options of ``docs/numerics/efficiency-study.md``), each as a short label:
     the extended observation, an action filter, a target entropy other than -1 per dimension
     or one that decays, a fixed temperature, an actor started from a policy, an actor warm-up."""
+    from aptrl.agents.config import SACConfig
+
+    paper = SACConfig()  # the paper's learner: its defaults are the setup the options depart from
     env = config.get("env_kwargs") or {}
     agent = config.get("agent") or {}
     out = []
@@ -152,19 +155,19 @@ def options_of(config: dict[str, Any]) -> list[str]:
         f = env["action_filter"]
         parts = [str(f.get("kind", "?"))] + [f"{k} {v}" for k, v in sorted(f.items()) if k != "kind"]
         out.append("action filter " + " ".join(parts))
-    if not agent.get("autotune_alpha", True):
+    if not agent.get("autotune_alpha", paper.autotune_alpha):
         out.append(f"fixed alpha {agent.get('alpha')}")
     else:
-        start = float(agent.get("target_entropy_per_dim", -1.0))
+        start = float(agent.get("target_entropy_per_dim", paper.target_entropy_per_dim))
         final = float(agent.get("target_entropy_final", start))
-        decay = int(agent.get("target_entropy_decay_updates", 0) or 0)
+        decay = int(agent.get("target_entropy_decay_updates", paper.target_entropy_decay_updates) or 0)
         if decay > 0 and final != start:
             out.append(f"target entropy {start:g} to {final:g} per dim over {decay} updates")
-        elif start != -1.0:
+        elif start != paper.target_entropy_per_dim:
             out.append(f"target entropy {start:g} per dim")
     if agent.get("init_actor"):
         out.append(f"actor from {Path(str(agent['init_actor'])).name}")
-    if int(agent.get("actor_warmup_updates", 0) or 0) > 0:
+    if int(agent.get("actor_warmup_updates", paper.actor_warmup_updates) or 0) > 0:
         out.append(f"actor warm-up {int(agent['actor_warmup_updates'])} updates")
     return out
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
 
 
 class ThreadChooser:
@@ -59,7 +58,8 @@ class ThreadChooser:
         self.epoch = 0
         self._warm_epoch = -1
         self._choices: dict[int, tuple[int, float, float]] = {}  # free cores -> (threads, when chosen, held for)
-        self._trials: dict[int, dict[int, list[Any]]] = {}  # free -> threads -> [updates, seconds, runs]
+        # free -> threads -> the trial's runs of updates: (seconds per update, updates)
+        self._trials: dict[int, dict[int, list[tuple[float, int]]]] = {}
 
     def _chosen(self, free: int) -> int | None:
         choice = self._choices.get(free)
@@ -76,7 +76,7 @@ class ThreadChooser:
         threads = 1 if free == 1 else self._chosen(free)
         if threads is None:
             trial = self._trials.setdefault(free, {})
-            pending = [n for n in (1, free) if trial.get(n, [0, 0.0])[0] < self.trial_updates]
+            pending = [n for n in (1, free) if sum(u for _, u in trial.get(n, [])) < self.trial_updates]
             threads = pending[0] if pending else self._decide(free, trial)
         if threads != self.threads:
             self.threads = threads
@@ -84,19 +84,18 @@ class ThreadChooser:
         return threads
 
     @staticmethod
-    def _per_update(entry: list[Any]) -> float:
+    def _per_update(runs: list[tuple[float, int]]) -> float:
         """Seconds per update of a trial: the median over its runs of updates, weighted by
         their updates, so that one run slowed by another process (a worker let go for a
         moment, a daemon waking) does not decide alone."""
-        runs = sorted(entry[2])  # (seconds per update, updates) per run
-        half, seen = entry[0] / 2.0, 0
-        for per_update, updates in runs:
+        half, seen = sum(u for _, u in runs) / 2.0, 0
+        for per_update, updates in sorted(runs):
             seen += updates
             if seen >= half:
                 return per_update
-        return entry[1] / entry[0]
+        raise ValueError("a trial with no runs of updates")
 
-    def _decide(self, free: int, trial: dict[int, list[Any]]) -> int:
+    def _decide(self, free: int, trial: dict[int, list[tuple[float, int]]]) -> int:
         one = self._per_update(trial[1])
         many = self._per_update(trial[free])
         threads = free if many * self.margin < one else 1
@@ -115,7 +114,4 @@ class ThreadChooser:
         if self._warm_epoch != epoch:  # the first run after a change warms the thread pool
             self._warm_epoch = epoch
             return
-        entry = self._trials.setdefault(self.free, {}).setdefault(self.threads, [0, 0.0, []])
-        entry[0] += updates
-        entry[1] += seconds
-        entry[2].append((seconds / updates, updates))
+        self._trials.setdefault(self.free, {}).setdefault(self.threads, []).append((seconds / updates, updates))
